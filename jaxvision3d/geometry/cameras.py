@@ -1,0 +1,654 @@
+"""Camera models: pinhole, Kannala-Brandt (OpenCV fisheye) and Mei unified (KITTI-360 fisheye).
+
+Each model is a frozen dataclass registered as a pytree whose fields are the parameters (JAX
+scalars for one camera; a batch of cameras has leading dimensions and is mapped over with
+``jax.vmap``). All three share one interface, as methods and as module functions:
+
+* ``project(cam, points_cam) -> (pixels, valid)``: points ``(..., 3)`` in metres in the camera
+  frame (x right, y down, z forward) to pixels ``(..., 2)`` ``(u, v)``, pixel centres at integers.
+* ``unproject(cam, pixels) -> (rays, valid)``: unit-norm viewing rays ``(..., 3)``.
+* ``backproject(cam, pixels, depth, depth_type="z" | "radial") -> (points_cam, valid)``.
+
+Conventions and guarantees:
+
+* Nothing returns NaN. Points a model cannot project (behind a pinhole camera, outside the Mei
+  validity cone, past the monotonic range of a fisheye polynomial) are flagged ``valid=False`` and
+  get finite placeholder pixels.
+* Every function is differentiable with respect to points, pixels and parameters. Singularities
+  (the principal point, ``z -> 0``, the Mei validity boundary) are guarded with the double-``where``
+  pattern so that gradients stay finite.
+* The iterative inverses (Kannala-Brandt ``theta_d -> theta``, Mei radial-tangential
+  undistortion) run a fixed number of Newton steps inside ``jax.lax.custom_root``: gradients come
+  from the implicit function theorem, not from unrolling the iterations.
+* Construction with concrete values checks the parameters eagerly and raises
+  :class:`~jaxvision3d.errors.CameraParameterError` naming the offending value. Under ``jit`` the
+  checks cannot run; out-of-range parameters then mark the outputs invalid.
+
+References: OpenCV ``cv::fisheye`` (Kannala-Brandt, ``theta_d = theta (1 + k1 theta^2 + ... +
+k4 theta^8)``); Mei & Rives, "Single View Point Omnidirectional Camera Calibration from Planar
+Grids", ICRA 2007, as implemented by OpenCV ``cv::omnidir`` and used by KITTI-360
+(``image_0x.yaml``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import re
+from typing import Any, ClassVar, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvision3d.errors import CalibrationError, CameraParameterError, ShapeError
+
+Array = jax.Array
+DepthType = Literal["z", "radial"]
+
+__all__ = [
+    "Pinhole",
+    "KannalaBrandt",
+    "MeiUnified",
+    "Camera",
+    "project",
+    "unproject",
+    "backproject",
+    "pixel_grid",
+    "in_image",
+]
+
+# Points closer than this to the camera plane (pinhole) or to the optical axis are treated
+# with the guarded branch. Metres (or normalised units) -- far below any real measurement.
+_EPS = 1e-9
+_NEWTON_STEPS = 12
+
+
+def _concrete(x: Any) -> np.ndarray | None:
+    """``x`` as a numpy array, or None when it is traced (inside jit/vmap/grad)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+    except TypeError:  # tracers of some transforms raise a plain TypeError
+        return None
+
+
+def _check_points(x: Array, last: int, name: str) -> Array:
+    x = jnp.asarray(x)
+    if x.ndim == 0 or x.shape[-1] != last:
+        raise ShapeError(f"{name} must have shape (..., {last}), got {tuple(x.shape)}")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def _safe_sqrt(x: Array, eps: float = 0.0) -> tuple[Array, Array]:
+    """``(sqrt(x), x > eps)`` with a finite gradient where ``x <= eps`` (double where)."""
+    ok = x > eps
+    return jnp.sqrt(jnp.where(ok, x, 1.0)), ok
+
+
+class _CameraBase:
+    """Shared pytree plumbing, validation and resize/crop helpers of the camera models."""
+
+    _fields: ClassVar[tuple[str, ...]]
+
+    def __post_init__(self):
+        for name in self._fields:
+            value = getattr(self, name)
+            if not isinstance(value, jax.Array) and _concrete(value) is not None:
+                value = jnp.asarray(value, dtype=jnp.result_type(float))
+                object.__setattr__(self, name, value)
+        self._validate()
+
+    # --- pytree protocol: unflattening bypasses __init__ so that jax may build instances
+    # whose leaves are tracers or placeholders without running the eager checks.
+    def _tree_flatten(self):
+        return tuple(getattr(self, f) for f in self._fields), None
+
+    @classmethod
+    def _tree_unflatten(cls, aux, leaves):
+        del aux
+        obj = object.__new__(cls)
+        for name, leaf in zip(cls._fields, leaves, strict=True):
+            object.__setattr__(obj, name, leaf)
+        return obj
+
+    # --- validation ---------------------------------------------------------------------
+    def _values(self) -> dict[str, np.ndarray] | None:
+        out = {}
+        for name in self._fields:
+            v = _concrete(getattr(self, name))
+            if v is None:
+                return None
+            out[name] = v
+        return out
+
+    def _validate(self) -> None:
+        values = self._values()
+        if values is None:
+            return
+        shapes = {np.shape(v) for v in values.values()}
+        try:
+            np.broadcast_shapes(*shapes)
+        except ValueError as e:
+            raise CameraParameterError(
+                f"{type(self).__name__} parameters have incompatible shapes "
+                f"{ {k: np.shape(v) for k, v in values.items()} }"
+            ) from e
+        for name, v in values.items():
+            if not np.all(np.isfinite(v)):
+                raise CameraParameterError(f"{type(self).__name__}.{name} must be finite, got {v}")
+        for name in ("fx", "fy"):
+            if np.any(values[name] <= 0):
+                raise CameraParameterError(
+                    f"{type(self).__name__}.{name} (focal length, px) must be > 0, "
+                    f"got {values[name]}"
+                )
+        self._validate_model(values)
+
+    def _validate_model(self, values: dict[str, np.ndarray]) -> None:
+        del values
+
+    def params_valid(self) -> Array:
+        """Traced counterpart of the eager checks: finite parameters, positive focal lengths.
+
+        Folded into every ``valid`` output so that out-of-range parameters reaching a jitted
+        function (where construction cannot raise) mark the outputs invalid.
+        """
+        ok = (self.fx > 0) & (self.fy > 0)
+        for name in self._fields:
+            ok = ok & jnp.isfinite(getattr(self, name))
+        return ok
+
+    # --- common helpers -----------------------------------------------------------------
+    @property
+    def K(self) -> Array:
+        """The 3x3 intrinsic matrix of the linear part (fx, fy, cx, cy; skew for pinhole)."""
+        skew = getattr(self, "skew", jnp.zeros_like(self.fx))
+        zero, one = jnp.zeros_like(self.fx), jnp.ones_like(self.fx)
+        rows = [
+            jnp.stack([self.fx, skew, self.cx], -1),
+            jnp.stack([zero, self.fy, self.cy], -1),
+            jnp.stack([zero, zero, one], -1),
+        ]
+        return jnp.stack(rows, -2)
+
+    def replace(self, **changes) -> _CameraBase:
+        """A copy with some parameters replaced (validated like a new camera)."""
+        return dataclasses.replace(self, **changes)
+
+    def scaled(self, sx: float, sy: float | None = None) -> _CameraBase:
+        """The camera of the image resized by ``(sx, sy)`` (new size = old size * s).
+
+        With pixel centres at integers a pixel coordinate maps as ``u' = (u + 0.5) sx - 0.5``
+        (the convention of ``cv2.resize``), so ``cx' = (cx + 0.5) sx - 0.5``. The visualDet3D
+        reference scales ``cx`` by ``sx`` alone; the two differ by ``0.5 (sx - 1)`` px.
+        Distortion parameters act on normalised coordinates and are unchanged.
+        """
+        sy = sx if sy is None else sy
+        changes = dict(
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
+        )
+        if hasattr(self, "skew"):
+            changes["skew"] = self.skew * sx
+        return self.replace(**changes)
+
+    def cropped(self, top: float = 0.0, left: float = 0.0) -> _CameraBase:
+        """The camera of the image cropped by ``top`` rows and ``left`` columns (pixels)."""
+        return self.replace(cx=self.cx - left, cy=self.cy - top)
+
+    def _normalized_from_pixels(self, pixels: Array) -> tuple[Array, Array]:
+        y = (pixels[..., 1] - self.cy) / self.fy
+        skew = getattr(self, "skew", 0.0)
+        x = (pixels[..., 0] - self.cx - skew * y) / self.fx
+        return x, y
+
+    def _pixels_from_normalized(self, x: Array, y: Array) -> Array:
+        skew = getattr(self, "skew", 0.0)
+        return jnp.stack([self.fx * x + skew * y + self.cx, self.fy * y + self.cy], -1)
+
+    def backproject(
+        self, pixels: Array, depth: Array, *, depth_type: DepthType = "z"
+    ) -> tuple[Array, Array]:
+        """Points ``(..., 3)`` at ``depth`` along the rays of ``pixels``.
+
+        Args:
+          pixels: ``(..., 2)`` pixel coordinates.
+          depth: ``(...)`` metres: the z coordinate (``depth_type="z"``) or the distance from
+            the optical centre (``"radial"``, what fisheye networks predict).
+        Returns:
+          ``(points_cam (..., 3), valid (...))``. For z-depth, rays at or behind the image plane
+          (possible with fisheye lenses) are invalid.
+        """
+        rays, valid = self.unproject(pixels)
+        depth = jnp.asarray(depth, rays.dtype)
+        if depth_type == "radial":
+            return rays * depth[..., None], valid
+        if depth_type != "z":
+            raise ValueError(f"depth_type must be 'z' or 'radial', got {depth_type!r}")
+        rz = rays[..., 2]
+        ok = rz > 1e-6
+        scale = jnp.where(ok, depth / jnp.where(ok, rz, 1.0), 0.0)
+        return rays * scale[..., None], valid & ok
+
+
+def _register(cls):
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    cls._fields = tuple(f.name for f in dataclasses.fields(cls))
+    jax.tree_util.register_pytree_node(cls, cls._tree_flatten, cls._tree_unflatten)
+    return cls
+
+
+# =====================================================================================
+# Pinhole
+# =====================================================================================
+@_register
+class Pinhole(_CameraBase):
+    """Perspective camera ``u = fx x/z + skew y/z + cx``, ``v = fy y/z + cy``.
+
+    Attributes:
+      fx, fy: focal lengths (px). cx, cy: principal point (px). skew: axis skew (px), usually 0.
+    """
+
+    fx: Any
+    fy: Any
+    cx: Any
+    cy: Any
+    skew: Any = 0.0
+
+    @classmethod
+    def from_K(cls, K) -> Pinhole:
+        """From a 3x3 intrinsic matrix (``(..., 3, 3)`` for a batch)."""
+        K = jnp.asarray(K, dtype=jnp.result_type(float))
+        if K.shape[-2:] != (3, 3):
+            raise ShapeError(f"K must have shape (..., 3, 3), got {tuple(K.shape)}")
+        return cls(K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2], K[..., 0, 1])
+
+    @classmethod
+    def from_P(cls, P) -> Pinhole:
+        """From a KITTI 3x4 projection matrix ``P = K [I | t]`` (e.g. ``P2``).
+
+        The translation ``t`` (the offset of this camera from the rectified reference camera) is
+        returned by :func:`translation_from_P`.
+        """
+        P = jnp.asarray(P, dtype=jnp.result_type(float))
+        if P.shape[-2:] != (3, 4):
+            raise ShapeError(f"P must have shape (..., 3, 4), got {tuple(P.shape)}")
+        return cls.from_K(P[..., :3, :3])
+
+    def project(self, points_cam: Array) -> tuple[Array, Array]:
+        """Pixels ``(..., 2)`` of ``points_cam`` ``(..., 3)``; valid where ``z > 0``."""
+        p = _check_points(points_cam, 3, "points_cam")
+        z = p[..., 2]
+        valid = z > _EPS
+        z_safe = jnp.where(valid, z, 1.0)
+        pixels = self._pixels_from_normalized(p[..., 0] / z_safe, p[..., 1] / z_safe)
+        return pixels, valid & self.params_valid()
+
+    def unproject(self, pixels: Array) -> tuple[Array, Array]:
+        """Unit rays ``(..., 3)`` through ``pixels`` ``(..., 2)``; always valid."""
+        uv = _check_points(pixels, 2, "pixels")
+        x, y = self._normalized_from_pixels(uv)
+        ray = jnp.stack([x, y, jnp.ones_like(x)], -1)
+        ray = ray / jnp.linalg.norm(ray, axis=-1, keepdims=True)
+        return ray, jnp.broadcast_to(self.params_valid(), x.shape)
+
+    def backproject(
+        self, pixels: Array, depth: Array, *, depth_type: DepthType = "z"
+    ) -> tuple[Array, Array]:
+        if depth_type != "z":
+            return super().backproject(pixels, depth, depth_type=depth_type)
+        uv = _check_points(pixels, 2, "pixels")
+        x, y = self._normalized_from_pixels(uv)
+        depth = jnp.asarray(depth, x.dtype)
+        pts = jnp.stack([x * depth, y * depth, jnp.broadcast_to(depth, x.shape)], -1)
+        return pts, jnp.broadcast_to(self.params_valid(), x.shape)
+
+
+def translation_from_P(P) -> Array:
+    """The translation ``t`` of ``P = K [I | t]`` (metres; ``t_x = -baseline`` for KITTI P3)."""
+    P = jnp.asarray(P, dtype=jnp.result_type(float))
+    K = P[..., :3, :3]
+    return jnp.linalg.solve(K, P[..., :, 3:4])[..., 0]
+
+
+# =====================================================================================
+# Kannala-Brandt (OpenCV fisheye)
+# =====================================================================================
+def _kb_poly(theta, k1, k2, k3, k4):
+    t2 = theta * theta
+    return theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+
+def _kb_dpoly(theta, k1, k2, k3, k4):
+    t2 = theta * theta
+    return 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))
+
+
+def _scalar_newton_solve(g, y):
+    """Tangent solve for an elementwise (diagonal) linear map ``g``."""
+    return y / g(jnp.ones_like(y))
+
+
+@_register
+class KannalaBrandt(_CameraBase):
+    """OpenCV fisheye model (``cv2.fisheye``), equidistant with a polynomial in the angle.
+
+    ``theta = atan2(sqrt(x^2 + y^2), z)``, ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 +
+    k3 theta^6 + k4 theta^8)``, ``u = fx theta_d x / r + cx``, ``v = fy theta_d y / r + cy``.
+
+    Using ``atan2`` (rather than OpenCV's ``atan(r / z)``) gives the same values in front of the
+    camera and extends the model to rays at and behind the image plane (fields of view over 180
+    degrees). A point is valid where the polynomial is increasing at its angle
+    (``d theta_d / d theta > 0``) and ``theta_d >= 0``; beyond that the model folds back and the
+    projection is not invertible.
+    """
+
+    fx: Any
+    fy: Any
+    cx: Any
+    cy: Any
+    k1: Any = 0.0
+    k2: Any = 0.0
+    k3: Any = 0.0
+    k4: Any = 0.0
+
+    @classmethod
+    def from_opencv(cls, K, D) -> KannalaBrandt:
+        """From ``cv2.fisheye`` arrays: ``K`` 3x3 and ``D = (k1, k2, k3, k4)``."""
+        K = np.asarray(K, dtype=float)
+        D = np.asarray(D, dtype=float).reshape(-1)
+        if K.shape != (3, 3) or D.shape != (4,):
+            raise ShapeError(f"expected K (3, 3) and D (4,), got {K.shape} and {D.shape}")
+        return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D)
+
+    def _dist(self):
+        return self.k1, self.k2, self.k3, self.k4
+
+    def project(self, points_cam: Array) -> tuple[Array, Array]:
+        p = _check_points(points_cam, 3, "points_cam")
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        r2 = x * x + y * y
+        r, off_axis = _safe_sqrt(r2, _EPS * _EPS)
+        theta = jnp.arctan2(r, z)
+        theta_d = _kb_poly(theta, *self._dist())
+        # On the optical axis theta_d / r -> 1 / z (the limit is even in x, y, so its
+        # gradient there is the exact one). Behind the camera on the axis nothing projects.
+        z_safe = jnp.where(z > _EPS, z, 1.0)
+        scale = jnp.where(off_axis, theta_d / r, 1.0 / z_safe)
+        on_axis_ok = z > _EPS
+        valid = jnp.where(
+            off_axis, (_kb_dpoly(theta, *self._dist()) > 0) & (theta_d >= 0), on_axis_ok
+        )
+        return self._pixels_from_normalized(scale * x, scale * y), valid & self.params_valid()
+
+    def unproject(self, pixels: Array) -> tuple[Array, Array]:
+        uv = _check_points(pixels, 2, "pixels")
+        xd, yd = self._normalized_from_pixels(uv)
+        theta_d, off_axis = _safe_sqrt(xd * xd + yd * yd, _EPS * _EPS)
+        theta_d = jnp.where(off_axis, theta_d, 0.0)
+        dist = self._dist()
+
+        def residual(theta):
+            return _kb_poly(theta, *dist) - theta_d
+
+        def newton(f, theta0):
+            def step(_, t):
+                return t - f(t) / _safe_denominator(_kb_dpoly(t, *dist))
+
+            t = jax.lax.fori_loop(0, _NEWTON_STEPS, step, theta0)
+            return jnp.clip(t, 0.0, math.pi)
+
+        theta = jax.lax.custom_root(residual, theta_d, newton, _scalar_newton_solve)
+        converged = jnp.abs(residual(theta)) <= 1e-6 * (1.0 + theta_d)
+        valid = converged & (_kb_dpoly(theta, *dist) > 0) & (theta < math.pi)
+        valid = valid & self.params_valid()
+        # sin(theta) / theta_d -> 1 at the principal point (theta ~ theta_d there).
+        s = jnp.where(off_axis, jnp.sin(theta) / jnp.where(off_axis, theta_d, 1.0), 1.0)
+        ray = jnp.stack([s * xd, s * yd, jnp.cos(theta)], -1)
+        return ray, valid
+
+
+def _safe_denominator(d):
+    return jnp.where(jnp.abs(d) > 1e-12, d, 1e-12)
+
+
+# =====================================================================================
+# Mei unified omnidirectional model (KITTI-360 fisheye)
+# =====================================================================================
+def _radtan(x, y, k1, k2, p1, p2):
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * k2)
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return xd, yd
+
+
+def _radtan_jacobian(x, y, k1, k2, p1, p2):
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * k2)
+    dradial = 2.0 * (k1 + 2.0 * k2 * r2)  # d radial / d (r2) * 2 -> times x or y
+    dxx = radial + x * dradial * x + 2.0 * p1 * y + 6.0 * p2 * x
+    dxy = x * dradial * y + 2.0 * p1 * x + 2.0 * p2 * y
+    dyx = y * dradial * x + 2.0 * p1 * x + 2.0 * p2 * y
+    dyy = radial + y * dradial * y + 6.0 * p1 * y + 2.0 * p2 * x
+    return dxx, dxy, dyx, dyy
+
+
+def _solve2(a, b, c, d, r0, r1):
+    """Solve ``[[a, b], [c, d]] x = r`` elementwise (guarded determinant)."""
+    det = _safe_denominator(a * d - b * c)
+    return (d * r0 - b * r1) / det, (a * r1 - c * r0) / det
+
+
+@_register
+class MeiUnified(_CameraBase):
+    """Mei unified omnidirectional model with radial-tangential distortion (``cv2.omnidir``).
+
+    A point is put on the unit sphere, ``Xs = X / |X|``, projected from a centre shifted by
+    ``xi`` along the axis, ``m = (xs, ys) / (zs + xi)``, distorted with ``k1, k2`` (radial) and
+    ``p1, p2`` (tangential) and mapped to pixels with ``gamma1 = fx``, ``gamma2 = fy``,
+    ``u0 = cx``, ``v0 = cy``. KITTI-360's fisheyes (``image_02.yaml``, ``image_03.yaml``) use it.
+
+    Validity (Mei's model is injective only inside a cone): ``zs > -w`` with ``w = xi`` for
+    ``xi <= 1`` and ``w = 1 / xi`` for ``xi > 1``; for the inverse, the lifting needs
+    ``1 + (1 - xi^2) r^2 >= 0``.
+    """
+
+    fx: Any
+    fy: Any
+    cx: Any
+    cy: Any
+    xi: Any
+    k1: Any = 0.0
+    k2: Any = 0.0
+    p1: Any = 0.0
+    p2: Any = 0.0
+
+    def _validate_model(self, values):
+        if np.any(values["xi"] < 0):
+            raise CameraParameterError(f"MeiUnified.xi must be >= 0, got {values['xi']}")
+
+    @classmethod
+    def from_opencv(cls, K, D, xi) -> MeiUnified:
+        """From ``cv2.omnidir`` arrays: ``K`` 3x3, ``D = (k1, k2, p1, p2)`` and ``xi``."""
+        K = np.asarray(K, dtype=float)
+        D = np.asarray(D, dtype=float).reshape(-1)
+        if K.shape != (3, 3) or D.shape != (4,):
+            raise ShapeError(f"expected K (3, 3) and D (4,), got {K.shape} and {D.shape}")
+        return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], float(np.asarray(xi).reshape(())), *D)
+
+    @classmethod
+    def from_kitti360_yaml(cls, path) -> MeiUnified:
+        """Read a KITTI-360 fisheye calibration (``calibration/image_02.yaml``).
+
+        The file is OpenCV YAML (``%YAML:1.0``) with ``model_type: MEI``,
+        ``mirror_parameters: xi``, ``distortion_parameters: k1 k2 p1 p2`` and
+        ``projection_parameters: gamma1 gamma2 u0 v0``. Image size is in
+        :func:`read_kitti360_yaml`.
+        """
+        return read_kitti360_yaml(path)[0]
+
+    def params_valid(self) -> Array:
+        return super().params_valid() & (self.xi >= 0)
+
+    def _w(self):
+        return jnp.where(self.xi <= 1.0, self.xi, 1.0 / jnp.where(self.xi > 1.0, self.xi, 1.0))
+
+    def _dist(self):
+        return self.k1, self.k2, self.p1, self.p2
+
+    def project(self, points_cam: Array) -> tuple[Array, Array]:
+        p = _check_points(points_cam, 3, "points_cam")
+        norm, nonzero = _safe_sqrt(jnp.sum(p * p, -1), _EPS * _EPS)
+        s = p / jnp.where(nonzero, norm, 1.0)[..., None]
+        denom = s[..., 2] + self.xi
+        valid = nonzero & (s[..., 2] > -self._w()) & (denom > 1e-9) & self.params_valid()
+        denom = jnp.where(valid, denom, 1.0)
+        xd, yd = _radtan(s[..., 0] / denom, s[..., 1] / denom, *self._dist())
+        return self._pixels_from_normalized(xd, yd), valid
+
+    def undistort(self, xd: Array, yd: Array) -> tuple[Array, Array]:
+        """Invert the radial-tangential distortion (Newton, implicit gradients)."""
+        dist = self._dist()
+        target = jnp.stack([xd, yd], -1)
+
+        def residual(m):
+            fx_, fy_ = _radtan(m[..., 0], m[..., 1], *dist)
+            return jnp.stack([fx_, fy_], -1) - target
+
+        def newton(f, m0):
+            def step(_, m):
+                r = f(m)
+                a, b, c, d = _radtan_jacobian(m[..., 0], m[..., 1], *dist)
+                dx, dy = _solve2(a, b, c, d, r[..., 0], r[..., 1])
+                return m - jnp.stack([dx, dy], -1)
+
+            return jax.lax.fori_loop(0, _NEWTON_STEPS, step, m0)
+
+        def tangent_solve(g, y):
+            e0 = jnp.zeros_like(y).at[..., 0].set(1.0)
+            e1 = jnp.zeros_like(y).at[..., 1].set(1.0)
+            c0, c1 = g(e0), g(e1)  # columns of the (block-diagonal) Jacobian
+            dx, dy = _solve2(c0[..., 0], c1[..., 0], c0[..., 1], c1[..., 1], y[..., 0], y[..., 1])
+            return jnp.stack([dx, dy], -1)
+
+        m = jax.lax.custom_root(residual, target, newton, tangent_solve)
+        err = jnp.max(jnp.abs(residual(m)), -1)
+        return m[..., 0], m[..., 1], err <= 1e-7 * (1.0 + jnp.max(jnp.abs(target), -1))
+
+    def unproject(self, pixels: Array) -> tuple[Array, Array]:
+        uv = _check_points(pixels, 2, "pixels")
+        xd, yd = self._normalized_from_pixels(uv)
+        x, y, converged = self.undistort(xd, yd)
+        r2 = x * x + y * y
+        disc = 1.0 + (1.0 - self.xi * self.xi) * r2
+        root, inside = _safe_sqrt(disc, 0.0)
+        factor = (self.xi + root) / (1.0 + r2)
+        ray = jnp.stack([factor * x, factor * y, factor - self.xi], -1)
+        valid = converged & inside & (ray[..., 2] > -self._w()) & self.params_valid()
+        return ray, valid
+
+
+def read_kitti360_yaml(path) -> tuple[MeiUnified, tuple[int, int]]:
+    """Parse a KITTI-360 ``image_0x.yaml``; returns ``(camera, (height, width))``.
+
+    Raises:
+      CalibrationError: naming the file and line for a missing file, an unparsable value, a
+        model other than MEI, or a missing key.
+    """
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise CalibrationError(f"cannot read calibration: {e.strerror}", path=path) from e
+    values: dict[str, tuple[str, int]] = {}
+    for i, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split("#", 1)[0].rstrip()
+        if not line.strip() or line.startswith("%") or line.strip() == "---":
+            continue
+        m = re.fullmatch(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*:\s*(.*)", line)
+        if m is None:
+            raise CalibrationError(f"cannot parse line {raw!r}", path=path, line=i)
+        if m.group(2):
+            values[m.group(1)] = (m.group(2).strip(), i)
+
+    def get(key: str, kind=float):
+        if key not in values:
+            raise CalibrationError(f"missing key {key!r}", path=path)
+        text_value, line = values[key]
+        try:
+            v = kind(text_value)
+        except ValueError as e:
+            raise CalibrationError(
+                f"{key}: not a number: {text_value!r}", path=path, line=line
+            ) from e
+        if kind is float and not math.isfinite(v):
+            raise CalibrationError(f"{key}: not finite: {text_value!r}", path=path, line=line)
+        return v
+
+    model = values.get("model_type", ("MEI", 0))[0].strip("'\"")
+    if model.upper() != "MEI":
+        raise CalibrationError(
+            f"model_type {model!r} is not MEI", path=path, line=values["model_type"][1]
+        )
+    try:
+        cam = MeiUnified(
+            get("gamma1"),
+            get("gamma2"),
+            get("u0"),
+            get("v0"),
+            get("xi"),
+            get("k1"),
+            get("k2"),
+            get("p1"),
+            get("p2"),
+        )
+    except CameraParameterError as e:
+        raise CalibrationError(str(e), path=path) from e
+    size = (int(get("image_height", int)), int(get("image_width", int)))
+    return cam, size
+
+
+Camera = Pinhole | KannalaBrandt | MeiUnified
+
+
+# =====================================================================================
+# Module-level interface
+# =====================================================================================
+def project(cam: Camera, points_cam: Array) -> tuple[Array, Array]:
+    """Project camera-frame points ``(..., 3)`` (m) to pixels ``(..., 2)``; ``(pixels, valid)``."""
+    return cam.project(points_cam)
+
+
+def unproject(cam: Camera, pixels: Array) -> tuple[Array, Array]:
+    """Unit viewing rays ``(..., 3)`` through ``pixels`` ``(..., 2)``; ``(rays, valid)``."""
+    return cam.unproject(pixels)
+
+
+def backproject(
+    cam: Camera, pixels: Array, depth: Array, *, depth_type: DepthType = "z"
+) -> tuple[Array, Array]:
+    """Points ``(..., 3)`` at ``depth`` (z or radial distance, m) through ``pixels``."""
+    return cam.backproject(pixels, depth, depth_type=depth_type)
+
+
+def pixel_grid(height: int, width: int, dtype=None) -> Array:
+    """``(height, width, 2)`` pixel coordinates ``(u, v)`` of pixel centres (integers)."""
+    dtype = dtype or jnp.result_type(float)
+    v, u = jnp.meshgrid(
+        jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype), indexing="ij"
+    )
+    return jnp.stack([u, v], -1)
+
+
+def in_image(pixels: Array, height: int, width: int) -> Array:
+    """Whether pixel coordinates ``(..., 2)`` fall inside an image (centres at integers)."""
+    u, v = pixels[..., 0], pixels[..., 1]
+    return (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
