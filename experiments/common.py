@@ -1,0 +1,64 @@
+"""What every experiment module shares: the command line and the workdir layout.
+
+An experiment module ``experiments/<task>.py`` defines ``get_config(arg)`` and
+``train_and_evaluate(config, workdir)`` and ends with::
+
+    if __name__ == "__main__":
+        common.main(__file__, train_and_evaluate)
+
+which parses ``--config=experiments/<task>.py:<preset> --config.a.b=value --workdir=DIR``
+(absl + ml_collections; the flags are defined only when run as a program, so importing the
+module in tests defines none).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+from collections.abc import Callable
+
+import ml_collections
+
+
+def workdir_layout(workdir: str | pathlib.Path) -> dict[str, pathlib.Path]:
+    """Create and return the standard run folders: ``figures/``, ``predictions/``, ``ckpt/``."""
+    root = pathlib.Path(workdir)
+    dirs = {"root": root}
+    for name in ("figures", "predictions", "ckpt"):
+        dirs[name] = root / name
+    for d in dirs.values():
+        d.mkdir(parents=True, exist_ok=True)
+    return dirs
+
+
+def write_config(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> None:
+    path = pathlib.Path(workdir) / "config.json"
+    path.write_text(config.to_json_best_effort(indent=2) + "\n")
+
+
+def write_metrics(metrics: dict, workdir: str | pathlib.Path) -> pathlib.Path:
+    path = pathlib.Path(workdir) / "metrics.json"
+    path.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def main(module_file: str, train_and_evaluate: Callable, default_workdir: str | None = None):
+    """Run an experiment module as a program (absl flags, ml_collections config)."""
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    name = pathlib.Path(module_file).stem
+    config_flag = config_flags.DEFINE_config_file(
+        "config", module_file, "Experiment config: path[:preset].", lock_config=True
+    )
+    flags.DEFINE_string("workdir", default_workdir or f"runs/{name}", "Output folder.")
+
+    def _run(argv):
+        if len(argv) > 1:
+            raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+        metrics = train_and_evaluate(config_flag.value, flags.FLAGS.workdir)
+        json.dump(metrics, sys.stdout, indent=2, sort_keys=True)
+        print()
+
+    app.run(_run)
