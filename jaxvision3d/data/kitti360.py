@@ -47,7 +47,6 @@ line.
 
 from __future__ import annotations
 
-import math
 import os
 import pathlib
 from collections.abc import Sequence
@@ -55,7 +54,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from jaxvision3d.data import kitti_raw
-from jaxvision3d.data.kitti_raw import RawCameraCalib, frame_name, read_image, read_timestamps
+from jaxvision3d.data.kitti_raw import RawCameraCalib, read_timestamps
+from jaxvision3d.data.sequence import PosedSequence, check_frame_offsets, read_image
 from jaxvision3d.errors import CalibrationError, FileFormatError, LabelError
 from jaxvision3d.geometry.cameras import MeiUnified, Pinhole, read_kitti360_yaml
 
@@ -417,7 +417,7 @@ def _list_frames(folder: pathlib.Path) -> dict[int, pathlib.Path]:
     return out
 
 
-class Kitti360Drive:
+class Kitti360Drive(PosedSequence):
     """One KITTI-360 drive as a map-style dataset of target frames with temporal sources.
 
     Args:
@@ -445,6 +445,10 @@ class Kitti360Drive:
     {source: (4, 4)}, and ``mask`` / ``depth`` when configured.
     """
 
+    sample_fields = ("camera", "image_size", "depth_type")
+    # Each image is checked against the calibrated size instead (see load_image).
+    check_image_shapes = False
+
     def __init__(
         self,
         root: PathLike,
@@ -462,13 +466,10 @@ class Kitti360Drive:
             raise ValueError(
                 f"camera must be one of {FISHEYE_CAMERAS + PERSPECTIVE_CAMERAS}, got {camera!r}"
             )
-        offsets = tuple(int(o) for o in frame_offsets)
-        if any(o == 0 for o in offsets) or len(set(offsets)) != len(offsets):
-            raise ValueError(f"frame_offsets must be distinct and non-zero, got {frame_offsets}")
+        self.frame_offsets = check_frame_offsets(frame_offsets)
         self.root = pathlib.Path(root)
         self.drive = drive
         self.camera_name = camera
-        self.frame_offsets = offsets
         self.load_images = load_images
         calib = self.root / "calibration"
         cam_to_pose_path = calib / "calib_cam_to_pose.txt"
@@ -515,24 +516,11 @@ class Kitti360Drive:
             self.mask = read_mask(mask_path, image_size=self.image_size)
         self.depth_dir = None if depth_dir is None else pathlib.Path(depth_dir)
 
-        have = set(self.image_paths) & set(self._pose_index)
-        frames = []
-        for f in sorted(have):
-            if not all(f + o in have for o in offsets):
-                continue
-            if filter_static:
-                p = self.T_world_cam[self._pose_index[f], :3, 3]
-                moved = [
-                    np.linalg.norm(self.T_world_cam[self._pose_index[f + o], :3, 3] - p)
-                    for o in offsets
-                ]
-                if min(moved, default=math.inf) < static_threshold:
-                    continue
-            frames.append(f)
-        self.frames = np.asarray(frames, dtype=np.int64)
-
-    def __len__(self) -> int:
-        return len(self.frames)
+        self._index_frames(
+            set(self.image_paths) & set(self._pose_index),
+            filter_static=filter_static,
+            static_threshold=static_threshold,
+        )
 
     def pose(self, frame: int) -> np.ndarray:
         """``T_world_cam`` (4, 4) of a frame number.
@@ -548,39 +536,11 @@ class Kitti360Drive:
             )
         return self.T_world_cam[i]
 
-    def relative_pose(self, tgt: int, src: int) -> np.ndarray:
-        """``T_src_tgt`` (4, 4): maps camera points of frame ``tgt`` into frame ``src``."""
-        return kitti_raw._inverse(self.pose(src)) @ self.pose(tgt)
-
-    def __getitem__(self, i: int) -> dict:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"index {i} out of range for {len(self)} frames")
-        t = int(self.frames[i])
-        sample: dict = {
-            "frame": t,
-            "time": None if self.times is None else float(self.times[t]),
-            "camera": self.camera,
-            "image_size": self.image_size,
-            "depth_type": self.depth_type,
-            "T_world_cam": self.pose(t).copy(),
-            "T_src_tgt": {},
-            "T_tgt_src": {},
-        }
-        images = {}
-        if self.load_images:
-            images["cur"] = self._image(t)
-        for o in self.frame_offsets:
-            name = frame_name(o)
-            T = self.relative_pose(t, t + o)
-            sample["T_src_tgt"][name] = T
-            sample["T_tgt_src"][name] = kitti_raw._inverse(T)
-            if self.load_images:
-                images[name] = self._image(t + o)
-        sample["image"] = images
+    def _add_extras(self, sample: dict, frame: int) -> None:
         if self.mask is not None:
             sample["mask"] = self.mask
         if self.depth_dir is not None:
-            path = self.depth_dir / f"{t:010d}.png"
+            path = self.depth_dir / f"{frame:010d}.png"
             if path.is_file():
                 depth = read_depth_png(path)
                 if depth.shape != tuple(self.image_size):
@@ -588,9 +548,9 @@ class Kitti360Drive:
                         f"depth map is {depth.shape}, expected {self.image_size}", path=str(path)
                     )
                 sample["depth"] = depth
-        return sample
 
-    def _image(self, frame: int) -> np.ndarray:
+    def load_image(self, frame: int) -> np.ndarray:
+        """The image of a frame number, checked against the calibrated ``image_size``."""
         path = self.image_paths[frame]
         image = read_image(path)
         if image.shape[:2] != tuple(self.image_size):

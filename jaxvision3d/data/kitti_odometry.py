@@ -44,9 +44,16 @@ import os
 import pathlib
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 
+from jaxvision3d.data.sequence import (
+    PosedSequence,
+    check_frame_offsets,
+    frame_name,
+    inverse,
+    read_image,
+    static_frames,
+)
 from jaxvision3d.errors import CalibrationError, FileFormatError, LabelError
 
 __all__ = [
@@ -216,27 +223,6 @@ def read_times(path: str | os.PathLike) -> np.ndarray:
     return np.array(times, dtype=np.float64)
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Reads a PNG: ``(H, W, 3)`` uint8 RGB for colour, ``(H, W, 1)`` uint8 for grey images.
-
-    Raises:
-      FileFormatError: missing or undecodable file.
-    """
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileFormatError("image not found", path=str(path))
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise FileFormatError("cannot decode image", path=str(path))
-    if image.dtype != np.uint8:
-        raise FileFormatError(f"expected an 8-bit image, got {image.dtype}", path=str(path))
-    if image.ndim == 2:
-        return image[..., None]
-    if image.shape[-1] == 4:
-        image = image[..., :3]
-    return np.ascontiguousarray(image[..., ::-1])
-
-
 def rig_extrinsic_from_P(P: np.ndarray) -> np.ndarray:
     """``T_cam_cam0`` (4, 4) float64 of a rectified camera, ``P = K [I | t]``: ``t = K^-1 P[:, 3]``.
 
@@ -247,50 +233,12 @@ def rig_extrinsic_from_P(P: np.ndarray) -> np.ndarray:
     return T
 
 
-def _inverse(T: np.ndarray) -> np.ndarray:
-    # A general inverse, not the rigid R^T form: KITTI's 7-digit rotations are orthonormal only to
-    # ~1e-7, and the reader should return exactly what the file's matrices imply.
-    return np.linalg.inv(T)
-
-
 def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
     """``T_a_b = inv(T_world_a) @ T_world_b`` (float64; maps points from frame ``b`` into ``a``)."""
-    return _inverse(T_world_a) @ T_world_b
+    return inverse(T_world_a) @ T_world_b
 
 
-def frame_name(offset: int) -> str:
-    """Key of a temporal source: -1 -> ``"prev"``, +1 -> ``"next"``, else ``"+k"`` / ``"-k"``."""
-    if offset == 0:
-        raise ValueError("offset 0 is the target frame itself")
-    return {-1: "prev", 1: "next"}.get(offset, f"{offset:+d}")
-
-
-def static_frames(
-    T_world_cam: np.ndarray, offsets: Sequence[int], *, static_threshold: float = 0.03
-) -> np.ndarray:
-    """Marks frames whose camera moves less than ``static_threshold`` metres to any neighbour.
-
-    Args:
-      T_world_cam: ``(N, 4, 4)`` poses of one camera.
-      offsets: temporal source offsets (non-zero ints). Neighbours outside ``[0, N)`` are ignored.
-      static_threshold: metres (FSNet: 0.03).
-
-    Returns:
-      ``(N,)`` bool, True for frames to drop.
-    """
-    n = len(T_world_cam)
-    static = np.zeros(n, dtype=bool)
-    positions = T_world_cam[:, :3, 3]
-    for offset in offsets:
-        idx = np.arange(n)
-        src = idx + offset
-        ok = (src >= 0) & (src < n)
-        moved = np.linalg.norm(positions[src[ok]] - positions[idx[ok]], axis=-1)
-        static[idx[ok]] |= moved < static_threshold
-    return static
-
-
-class KittiOdometrySequence:
+class KittiOdometrySequence(PosedSequence):
     """One KITTI odometry sequence as a map-style dataset of target frames with their sources.
 
     Args:
@@ -315,6 +263,9 @@ class KittiOdometrySequence:
         disagree between images, poses and times.
     """
 
+    sample_fields = ("P", "K")
+    _invert = staticmethod(inverse)
+
     def __init__(
         self,
         root: str | os.PathLike,
@@ -329,13 +280,10 @@ class KittiOdometrySequence:
     ):
         if camera not in CAMERAS:
             raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
-        offsets = tuple(int(o) for o in frame_offsets)
-        if any(o == 0 for o in offsets) or len(set(offsets)) != len(offsets):
-            raise ValueError(f"frame_offsets must be distinct and non-zero, got {frame_offsets}")
+        self.frame_offsets = check_frame_offsets(frame_offsets)
         self.root = pathlib.Path(root)
         self.sequence = f"{int(sequence):02d}" if str(sequence).isdigit() else str(sequence)
         self.camera = camera
-        self.frame_offsets = offsets
         self.stereo = stereo
         self.load_images = load_images
         seq_dir = self.root / "sequences" / self.sequence
@@ -348,15 +296,14 @@ class KittiOdometrySequence:
         self.T_cam_cam0 = rig_extrinsic_from_P(self.P)
         partner = _STEREO_PARTNER[camera]
         self.T_partner_cam0 = rig_extrinsic_from_P(self.calib[f"P{int(partner[-1])}"])
+        # T_partner_cam = T_partner_cam0 @ T_cam0_cam (same time, rigid rig).
+        self.T_partner_cam = self.T_partner_cam0 @ inverse(self.T_cam_cam0)
 
         self.image_paths = self._list_images(seq_dir / camera)
         self.partner_paths = self._list_images(seq_dir / partner) if stereo else None
         n = len(self.image_paths)
-        if self.partner_paths is not None and len(self.partner_paths) != n:
-            raise FileFormatError(
-                f"{partner} has {len(self.partner_paths)} frames but {camera} has {n}",
-                path=str(seq_dir / partner),
-            )
+        if stereo:
+            self._check_partner_count(partner, camera, seq_dir / partner)
 
         times_path = seq_dir / "times.txt"
         self.times = read_times(times_path) if times_path.is_file() else None
@@ -375,16 +322,8 @@ class KittiOdometrySequence:
             )
         self.T_world_cam0 = T_world_cam0
         # T_world_cam = T_world_cam0 @ T_cam0_cam.
-        self.T_world_cam = T_world_cam0 @ _inverse(self.T_cam_cam0)
-
-        idx = np.arange(n)
-        inside = np.ones(n, dtype=bool)
-        for o in offsets:
-            inside &= (idx + o >= 0) & (idx + o < n)
-        keep = inside
-        if filter_static and offsets:
-            keep &= ~static_frames(self.T_world_cam, offsets, static_threshold=static_threshold)
-        self.frames = idx[keep]
+        self.T_world_cam = T_world_cam0 @ inverse(self.T_cam_cam0)
+        self._index_frames(range(n), filter_static=filter_static, static_threshold=static_threshold)
 
     @staticmethod
     def _list_images(folder: pathlib.Path) -> list[pathlib.Path]:
@@ -399,49 +338,3 @@ class KittiOdometrySequence:
                     f"expected frame {i:06d}.png (frames must be consecutive)", path=str(p)
                 )
         return paths
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def relative_pose(self, tgt: int, src: int) -> np.ndarray:
-        """``T_src_tgt`` (4, 4) between two frame numbers of this camera (target -> source)."""
-        return relative_pose(self.T_world_cam[src], self.T_world_cam[tgt])
-
-    def __getitem__(self, i: int) -> dict:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"index {i} out of range for {len(self)} frames")
-        t = int(self.frames[i])
-        sample: dict = {
-            "frame": t,
-            "time": None if self.times is None else float(self.times[t]),
-            "P": self.P.copy(),
-            "K": self.K.copy(),
-            "T_world_cam": self.T_world_cam[t].copy(),
-            "T_src_tgt": {},
-            "T_tgt_src": {},
-        }
-        images: dict[str, np.ndarray] = {}
-        if self.load_images:
-            images["cur"] = read_image(self.image_paths[t])
-        for o in self.frame_offsets:
-            name = frame_name(o)
-            T_src_tgt = self.relative_pose(t, t + o)
-            sample["T_src_tgt"][name] = T_src_tgt
-            sample["T_tgt_src"][name] = _inverse(T_src_tgt)
-            if self.load_images:
-                images[name] = read_image(self.image_paths[t + o])
-        if self.stereo:
-            # T_partner_cam = T_partner_cam0 @ T_cam0_cam (same time, rigid rig).
-            T_src_tgt = self.T_partner_cam0 @ _inverse(self.T_cam_cam0)
-            sample["T_src_tgt"]["stereo"] = T_src_tgt
-            sample["T_tgt_src"]["stereo"] = _inverse(T_src_tgt)
-            if self.load_images:
-                images["stereo"] = read_image(self.partner_paths[t])
-        if self.load_images:
-            shapes = {k: v.shape for k, v in images.items()}
-            if len(set(shapes.values())) != 1:
-                raise FileFormatError(
-                    f"images of frame {t} differ in size: {shapes}", path=str(self.image_paths[t])
-                )
-        sample["image"] = images
-        return sample

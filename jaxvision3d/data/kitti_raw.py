@@ -80,7 +80,15 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from jaxvision3d.data.kitti_odometry import static_frames
+from jaxvision3d.data.sequence import (
+    PosedSequence,
+    check_frame_offsets,
+    frame_name,
+    homogeneous,
+    read_image,
+    rigid_inverse,
+    static_frames,
+)
 from jaxvision3d.errors import CalibrationError, FileFormatError
 from jaxvision3d.geometry.cameras import Pinhole
 
@@ -155,20 +163,6 @@ def _read_text(path: PathLike, error: type[FileFormatError]) -> str:
     except UnicodeDecodeError as exc:
         line = data[: exc.start].count(b"\n") + 1
         raise error(f"not UTF-8 text: {exc.reason}", path=str(path), line=line) from None
-
-
-def _homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.zeros(R.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def _inverse(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms ``(..., 4, 4)`` (``R^T, -R^T t``)."""
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    return _homogeneous(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
 
 
 # =================================================================================================
@@ -377,7 +371,7 @@ def read_rigid_calib(path: PathLike) -> np.ndarray:
             raise CalibrationError(f"missing {key}", path=str(path))
     R = np.asarray(values["R"]).reshape(3, 3)
     _check_rotation(R, "R", str(path))
-    return _homogeneous(R, np.asarray(values["T"]))
+    return homogeneous(R, np.asarray(values["T"]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -631,7 +625,7 @@ def oxts_to_poses(oxts: np.ndarray, *, scale: float | None = None) -> np.ndarray
     x, y = latlon_to_mercator(oxts[:, 0], oxts[:, 1], scale)
     t = np.stack([x, y, oxts[:, 2]], axis=-1)
     R = rotation_from_rpy(oxts[:, 3], oxts[:, 4], oxts[:, 5])
-    return _homogeneous(R, t - t[0])
+    return homogeneous(R, t - t[0])
 
 
 def poses_to_oxts(
@@ -664,7 +658,7 @@ def poses_to_oxts(
 
 def relative_poses(T_world_cam: np.ndarray, tgt, src) -> np.ndarray:
     """``T_src_tgt = inv(T_world_cam[src]) @ T_world_cam[tgt]``: points of ``tgt`` into ``src``."""
-    return _inverse(T_world_cam[src]) @ T_world_cam[tgt]
+    return rigid_inverse(T_world_cam[src]) @ T_world_cam[tgt]
 
 
 # =================================================================================================
@@ -749,36 +743,6 @@ def read_split_file(path: PathLike) -> list[tuple[str, int, str]]:
     return out
 
 
-def read_image(path: PathLike) -> np.ndarray:
-    """Reads a PNG/JPEG: ``(H, W, 3)`` uint8 RGB, or ``(H, W, 1)`` uint8 for grey images.
-
-    Raises:
-      FileFormatError: missing or undecodable file, or not 8-bit.
-    """
-    import cv2
-
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileFormatError("image not found", path=str(path))
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise FileFormatError("cannot decode image", path=str(path))
-    if image.dtype != np.uint8:
-        raise FileFormatError(f"expected an 8-bit image, got {image.dtype}", path=str(path))
-    if image.ndim == 2:
-        return image[..., None]
-    if image.shape[-1] == 4:
-        image = image[..., :3]
-    return np.ascontiguousarray(image[..., ::-1])
-
-
-def frame_name(offset: int) -> str:
-    """Key of a temporal source: -1 -> ``"prev"``, +1 -> ``"next"``, else ``"+k"`` / ``"-k"``."""
-    if offset == 0:
-        raise ValueError("offset 0 is the target frame itself")
-    return {-1: "prev", 1: "next"}.get(offset, f"{offset:+d}")
-
-
 def _numbered_files(folder: pathlib.Path, suffix: str) -> list[pathlib.Path]:
     """``folder/%010d<suffix>`` numbered 0..N-1 (raises on gaps or foreign names)."""
     paths = sorted(folder.glob(f"*{suffix}"))
@@ -799,7 +763,7 @@ _CAMERAS = ("image_00", "image_01", "image_02", "image_03")
 _STEREO_PARTNER = {"image_00": 1, "image_01": 0, "image_02": 3, "image_03": 2}
 
 
-class KittiRawDrive:
+class KittiRawDrive(PosedSequence):
     """One KITTI raw drive (``*_sync``) as a map-style dataset of target frames with sources.
 
     Args:
@@ -822,6 +786,9 @@ class KittiRawDrive:
       T_world_imu, T_world_cam: ``(N, 4, 4)``. T_cam_imu: ``(4, 4)``.
       frames: the kept target frame numbers.
 
+    ``relative_pose(tgt, src)`` (``T_src_tgt``, points of ``tgt`` into ``src``) equals
+    ``T_cam_imu @ inv(T_world_imu[src]) @ T_world_imu[tgt] @ inv(T_cam_imu)``.
+
     Samples (``drive[i]``) are dicts: ``frame`` (int), ``time`` (s or None), ``image``
     {``"cur"``, source names: ``(H, W, 3)`` uint8 RGB}, ``P``, ``K``, ``T_world_cam`` (4, 4),
     ``T_src_tgt`` / ``T_tgt_src`` {source name: (4, 4)} in ``camera``'s frame (``T_src_tgt`` maps
@@ -831,6 +798,8 @@ class KittiRawDrive:
       FileFormatError (or CalibrationError): missing folders or files, malformed files, or frame
         counts that disagree between images, OXTS packets and timestamps.
     """
+
+    sample_fields = ("P", "K")
 
     def __init__(
         self,
@@ -847,14 +816,11 @@ class KittiRawDrive:
     ):
         if camera not in _CAMERAS:
             raise ValueError(f"camera must be one of {_CAMERAS}, got {camera!r}")
-        offsets = tuple(int(o) for o in frame_offsets)
-        if any(o == 0 for o in offsets) or len(set(offsets)) != len(offsets):
-            raise ValueError(f"frame_offsets must be distinct and non-zero, got {frame_offsets}")
+        self.frame_offsets = check_frame_offsets(frame_offsets)
         self.drive_dir = pathlib.Path(drive_dir)
         if not self.drive_dir.is_dir():
             raise FileFormatError("drive folder not found", path=str(self.drive_dir))
         self.camera_name = camera
-        self.frame_offsets = offsets
         self.stereo = stereo
         self.load_images = load_images
         cam_id = int(camera[-1])
@@ -879,11 +845,7 @@ class KittiRawDrive:
         if stereo:
             partner = f"image_{_STEREO_PARTNER[camera]:02d}"
             self.partner_paths = _numbered_files(self.drive_dir / partner / "data", ".png")
-            if len(self.partner_paths) != n:
-                raise FileFormatError(
-                    f"{partner} has {len(self.partner_paths)} frames but {camera} has {n}",
-                    path=str(self.drive_dir / partner),
-                )
+            self._check_partner_count(partner, camera, self.drive_dir / partner)
         times_path = self.drive_dir / camera / "timestamps.txt"
         self.times = read_timestamps(times_path) if times_path.is_file() else None
         if self.times is not None and len(self.times) != n:
@@ -899,68 +861,15 @@ class KittiRawDrive:
 
         self.T_world_imu = oxts_to_poses(self.oxts)
         self.T_cam_imu = self.calib.T_cam_imu(cam_id, rig_offset=rig_offset)
-        self.T_world_cam = self.T_world_imu @ _inverse(self.T_cam_imu)
+        self.T_world_cam = self.T_world_imu @ rigid_inverse(self.T_cam_imu)
         if stereo:
             # Same time, rectified rig: T_partner_cam = T_partner_rect0 @ inv(T_cam_rect0), a pure
             # translation (the baseline).
             partner_calib = self.calib.cameras[_STEREO_PARTNER[camera]]
-            self.T_partner_cam = partner_calib.T_cam_rect0 @ _inverse(cam_calib.T_cam_rect0)
+            self.T_partner_cam = partner_calib.T_cam_rect0 @ rigid_inverse(cam_calib.T_cam_rect0)
 
-        idx = np.arange(n)
-        keep = np.ones(n, dtype=bool)
-        for o in offsets:
-            keep &= (idx + o >= 0) & (idx + o < n)
-        if filter_static and offsets:
-            keep &= ~static_frames(self.T_world_cam, offsets, static_threshold=static_threshold)
-        self.frames = idx[keep]
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def relative_pose(self, tgt: int, src: int) -> np.ndarray:
-        """``T_src_tgt`` (4, 4) between frame numbers: maps camera points of ``tgt`` into ``src``.
-
-        Equal to ``T_cam_imu @ inv(T_world_imu[src]) @ T_world_imu[tgt] @ inv(T_cam_imu)``.
-        """
-        return relative_poses(self.T_world_cam, tgt, src)
+        self._index_frames(range(n), filter_static=filter_static, static_threshold=static_threshold)
 
     def velodyne_path(self, frame: int) -> pathlib.Path:
         """``velodyne_points/data/%010d.bin`` of a frame (read it with ``kitti.read_velodyne``)."""
         return self.drive_dir / "velodyne_points" / "data" / f"{int(frame):010d}.bin"
-
-    def __getitem__(self, i: int) -> dict:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"index {i} out of range for {len(self)} frames")
-        t = int(self.frames[i])
-        sample: dict = {
-            "frame": t,
-            "time": None if self.times is None else float(self.times[t]),
-            "P": self.P.copy(),
-            "K": self.K.copy(),
-            "T_world_cam": self.T_world_cam[t].copy(),
-            "T_src_tgt": {},
-            "T_tgt_src": {},
-        }
-        images: dict[str, np.ndarray] = {}
-        if self.load_images:
-            images["cur"] = read_image(self.image_paths[t])
-        for o in self.frame_offsets:
-            name = frame_name(o)
-            T = self.relative_pose(t, t + o)
-            sample["T_src_tgt"][name] = T
-            sample["T_tgt_src"][name] = _inverse(T)
-            if self.load_images:
-                images[name] = read_image(self.image_paths[t + o])
-        if self.stereo:
-            sample["T_src_tgt"]["stereo"] = self.T_partner_cam.copy()
-            sample["T_tgt_src"]["stereo"] = _inverse(self.T_partner_cam)
-            if self.load_images:
-                images["stereo"] = read_image(self.partner_paths[t])
-        if self.load_images:
-            shapes = {k: v.shape for k, v in images.items()}
-            if len(set(shapes.values())) != 1:
-                raise FileFormatError(
-                    f"images of frame {t} differ in size: {shapes}", path=str(self.image_paths[t])
-                )
-        sample["image"] = images
-        return sample
