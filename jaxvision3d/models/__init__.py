@@ -1,0 +1,27 @@
+"""Flax Linen models. Outputs are dicts with string keys; BatchNorm state lives in ``batch_stats``.
+
+Modules: ``resnet`` (ResNet-18/34/50/101 backbones with named multi-scale features, frozen BN,
+dilation, torchvision ImageNet weight import).
+"""
+
+from jaxvision3d.models import resnet
+from jaxvision3d.models.resnet import (
+    ResNet,
+    ResNet18,
+    ResNet34,
+    ResNet50,
+    ResNet101,
+    ResNetTiny,
+    ResNetTinyBottleneck,
+)
+
+__all__ = [
+    "resnet",
+    "ResNet",
+    "ResNet18",
+    "ResNet34",
+    "ResNet50",
+    "ResNet101",
+    "ResNetTiny",
+    "ResNetTinyBottleneck",
+]
