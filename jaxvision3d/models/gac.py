@@ -6,7 +6,8 @@ touches the ground, a geometric offset below it. GAC (the reference's ``LookGrou
 1. A virtual-disparity prior map from the ground plane (camera 1.65 m above a flat road,
    ``geometry.ground.virtual_disparity``), one value per feature-map row.
 2. A predicted vertical offset: the geometric offset from an object centre of average height
-   ``1.535 m`` to its ground contact (``geometry.ground.gac_vertical_offset``) plus a learned residual
+   ``1.535 m`` to its ground contact (``geometry.ground.gac_vertical_offset``) plus a learned
+   residual
    ``0.1 tanh(conv(x))`` whose gradient is scaled by ``0.05`` (forward ``0.1 tanh``, backward
    ``x 0.005``), in units of half the feature-map height as in the reference.
 3. Bilinear sampling of ``[prior, features]`` at ``(u, v + offset)`` with border padding, in pixel
