@@ -7,9 +7,8 @@ touches the ground, a geometric offset below it. GAC (the reference's ``LookGrou
    ``geometry.ground.virtual_disparity``), one value per feature-map row.
 2. A predicted vertical offset: the geometric offset from an object centre of average height
    ``1.535 m`` to its ground contact (``geometry.ground.gac_vertical_offset``) plus a learned
-   residual
-   ``0.1 tanh(conv(x))`` whose gradient is scaled by ``0.05`` (forward ``0.1 tanh``, backward
-   ``x 0.005``), in units of half the feature-map height as in the reference.
+   residual ``0.1 tanh(conv(x))`` whose gradient is scaled by ``0.05`` (forward ``0.1 tanh``,
+   backward ``x 0.005``), in units of half the feature-map height as in the reference.
 3. Bilinear sampling of ``[prior, features]`` at ``(u, v + offset)`` with border padding, in pixel
    coordinates (``geometry.warp.bilinear_sample``; no ``[-1, 1]`` grids).
 4. Residual merge ``relu(x + alpha conv1x1(sampled))`` with a learnable scalar ``alpha`` that
