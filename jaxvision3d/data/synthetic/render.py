@@ -1,0 +1,1241 @@
+"""Vectorised ray casting of the synthetic world: images, exact depth, instance masks, labels.
+
+Every pixel's viewing ray is intersected analytically with the ground plane ``y = mount_height``
+and with every oriented box (slab method in the box's own frame) that can project into the
+image; a z-buffer keeps the nearest hit. For the pinhole the ray of pixel ``(u, v)`` is
+``((u - cx) / fx, (v - cy) / fy, 1)``, which separates into a row part and a column part, so the
+slab test of a box costs a handful of operations on the pixels of its projected rectangle:
+
+* ground pixel: ``depth = mount_height * fy / (v - cy)`` exactly (up to float32 rounding);
+* box pixel: the back-projected point ``depth * ray`` lies on the box's surface.
+
+The camera must be level (its rotation in the world is about the y axis only), which holds for
+every pose the generators produce; the ground is then the plane ``y = mount_height`` of every
+camera.
+
+Appearance (all view-independent, so that two views of a surface agree photometrically): Lambert
+shading with a sun and a sky dome, sun shadows cast by every box onto the ground (boxes receive no
+shadows), anti-aliased procedural textures (mip-mapped noise, box-filtered markings and windows),
+and distance fog towards the horizon colour.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import cv2
+import numpy as np
+
+from jaxvision3d.data.synthetic import scene as sc
+from jaxvision3d.data.synthetic.noise import NoiseTexture
+from jaxvision3d.data.synthetic.rig import CameraRig
+from jaxvision3d.errors import Jaxvision3dError
+
+__all__ = ["View", "render_view", "camera_pose", "box_rectangles"]
+
+_NEAR = 0.05  # metres: nearest ray hit considered
+_FAR = 400.0  # metres: primitives farther than this are not drawn
+_SHADOW_FAR = 80.0  # metres: shadows of primitives farther than this are not drawn
+_BATCH_AREA = 4000  # pixels: objects / structures with smaller windows are cast in one batch
+_NO_SHADOW = (sc.MAT_TYRE, sc.MAT_POLE, sc.MAT_SIGN)  # thin or hidden boxes cast no shadow
+
+
+@dataclasses.dataclass
+class View:
+    """One rendered camera image with its exact geometry.
+
+    Attributes:
+      image: ``(H, W, 3)`` uint8 RGB.
+      depth: ``(H, W)`` float32 z-depth in metres in this camera's frame; 0 for sky (and for
+        fisheye pixels without a ray or behind the image plane).
+      distance: ``(H, W)`` float32 distance from the optical centre along the ray, metres; 0 for
+        sky.
+      instance: ``(H, W)`` int32 index of the labelled object seen at each pixel, -1 elsewhere.
+      surface: ``(H, W)`` uint8: 0 sky / no ray, 1 ground, 2 structure, 3 object.
+      reflectance: ``(H, W)`` float32 albedo luminance in [0, 1] (LiDAR intensity).
+      amodal_pixels: ``(O,)`` int: pixels each object would cover with nothing in front of it
+        (inside the image).
+      visible_pixels: ``(O,)`` int: pixels where the object is the nearest surface.
+      visible_box: ``(O, 4)`` float64 ``x1, y1, x2, y2``: the rectangle covered by the visible
+        pixels (pixel edges, i.e. centres -/+ 0.5), clipped to ``[0, W - 1] x [0, H - 1]`` like
+        KITTI's boxes and ``boxes3d.project_box``; NaN where none.
+      T_world_cam: ``(4, 4)`` pose of this camera.
+      time: seconds.
+    """
+
+    image: np.ndarray
+    depth: np.ndarray
+    distance: np.ndarray
+    instance: np.ndarray
+    surface: np.ndarray
+    reflectance: np.ndarray
+    amodal_pixels: np.ndarray
+    visible_pixels: np.ndarray
+    visible_box: np.ndarray
+    T_world_cam: np.ndarray
+    time: float
+
+
+# =====================================================================================
+# Per-rig and per-scene caches
+# =====================================================================================
+@dataclasses.dataclass
+class _Rays:
+    dx: np.ndarray  # broadcastable to (H, W)
+    dy: np.ndarray
+    dz: np.ndarray
+    valid: np.ndarray  # (H, W)
+    norm: np.ndarray  # |d|, broadcastable
+    dx1: np.ndarray  # pinhole: (W,) float32 column part of the rays
+    dy1: np.ndarray  # pinhole: (H,) float32 row part of the rays
+    t_ground: np.ndarray  # ray parameter of the ground hit (inf above the horizon), float32
+    focal: float
+    pinhole: bool
+
+
+@functools.lru_cache(maxsize=8)
+def _rays(rig: CameraRig) -> _Rays:
+    dx, dy, dz, valid = rig.rays()
+    norm = np.sqrt(dx * dx + dy * dy + dz * dz)
+    with np.errstate(divide="ignore"):
+        tg = np.where(dy > 1e-9, rig.mount_height / np.where(dy > 1e-9, dy, 1.0), np.inf)
+    if not rig.is_pinhole:
+        tg = np.where(valid, tg, np.inf)
+    dx1 = dx[0].astype(np.float32) if rig.is_pinhole else None
+    dy1 = dy[:, 0].astype(np.float32) if rig.is_pinhole else None
+    return _Rays(
+        dx,
+        dy,
+        dz,
+        valid,
+        norm,
+        dx1,
+        dy1,
+        tg.astype(np.float32),
+        float(np.sqrt(rig.fx * rig.fy)),
+        rig.is_pinhole,
+    )
+
+
+_SKY_FACTOR = 4  # the sky is shaded on a grid this many times coarser, then upsampled
+
+
+@functools.lru_cache(maxsize=8)
+def _sky_rays(rig: CameraRig) -> _Rays:
+    """Pinhole rays of a coarse grid (``_SKY_FACTOR``) over the rows above the horizon.
+
+    Coarse pixel ``(i, j)`` sits at full-resolution coordinates ``f i + (f - 1) / 2``, where
+    ``cv2.resize`` by ``f`` puts it. Only rows up to one past the horizon are kept; the sky below
+    the horizon is the horizon colour.
+    """
+    f = _SKY_FACTOR
+    H, W = -(-rig.height // f), -(-rig.width // f)
+    rows = int(np.clip(np.floor((rig.cy - (f - 1) / 2) / f) + 2, 1, H))
+    dx = ((f * np.arange(W) + (f - 1) / 2 - rig.cx) / rig.fx)[None, :]
+    dy = ((f * np.arange(rows) + (f - 1) / 2 - rig.cy) / rig.fy)[:, None]
+    dz = np.ones((1, 1))
+    norm = np.sqrt(dx * dx + dy * dy + 1.0)
+    return _Rays(
+        dx, dy, dz, np.ones((H, W), bool), norm, dx[0].astype(np.float32),
+        dy[:, 0].astype(np.float32), np.zeros((rows, 1), np.float32),
+        float(np.sqrt(rig.fx * rig.fy)) / f, True,
+    )  # fmt: skip
+
+
+@functools.lru_cache(maxsize=4)
+def _textures(seed: int) -> tuple[NoiseTexture, NoiseTexture]:
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x7E57])
+    return NoiseTexture(rng, size=256, beta=1.0), NoiseTexture(rng, size=128, beta=0.6)
+
+
+def camera_pose(T_world_left: np.ndarray, rig: CameraRig, camera: int) -> np.ndarray:
+    """``T_world_cam`` of camera ``camera`` (2 = left, 3 = right; 0/1 alias them)."""
+    T = np.eye(4)
+    T[:3, 3] = rig.camera_offset(camera)
+    return T_world_left @ T
+
+
+# =====================================================================================
+# Box rectangles
+# =====================================================================================
+_EDGES = np.array(
+    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]]
+)
+_SIGNS = np.array(
+    [
+        [1, 1, 1],
+        [-1, 1, 1],
+        [-1, 1, -1],
+        [1, 1, -1],
+        [1, -1, 1],
+        [-1, -1, 1],
+        [-1, -1, -1],
+        [1, -1, -1],
+    ],
+    dtype=np.float64,
+)
+
+
+def _corners(center: np.ndarray, half: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """``(P, 8, 3)`` corners of oriented boxes."""
+    local = _SIGNS[None] * half[:, None, :]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    x = c * local[..., 0] + s * local[..., 2]
+    z = -s * local[..., 0] + c * local[..., 2]
+    return np.stack([x, local[..., 1], z], -1) + center[:, None, :]
+
+
+def box_rectangles(corners: np.ndarray, K: np.ndarray, *, near: float = 0.1) -> tuple:
+    """Image rectangles of boxes given by their corners, clipped at the plane ``z = near``.
+
+    Args:
+      corners: ``(P, 8, 3)`` box corners in the camera frame (order of ``_SIGNS``: corners
+        ``i`` and ``i + 4`` are joined by an edge, as are 0-1-2-3 and 4-5-6-7).
+      K: ``(3, 3)`` intrinsics (pinhole).
+      near: metres.
+
+    Returns:
+      ``(rect (P, 4) [u1, v1, u2, v2] float64, valid (P,))``; invalid where the whole box is
+      behind the near plane.
+    """
+    a = corners[:, _EDGES[:, 0]]
+    b = corners[:, _EDGES[:, 1]]
+    za, zb = a[..., 2], b[..., 2]
+    ina, inb = za >= near, zb >= near
+    cross = ina != inb
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tt = np.where(cross, (near - za) / np.where(cross, zb - za, 1.0), 0.0)
+    hit = a + tt[..., None] * (b - a)
+    pa = np.where(ina[..., None], a, hit)
+    pb = np.where(inb[..., None], b, hit)
+    pts = np.concatenate([pa, pb], axis=1)
+    keep = np.concatenate([ina | inb, ina | inb], axis=1)
+    z = np.where(keep, np.maximum(pts[..., 2], 0.5 * near), 1.0)
+    u = K[0, 0] * pts[..., 0] / z + K[0, 1] * pts[..., 1] / z + K[0, 2]
+    v = K[1, 1] * pts[..., 1] / z + K[1, 2]
+    big = 1e30
+    rect = np.stack(
+        [
+            np.where(keep, u, big).min(1),
+            np.where(keep, v, big).min(1),
+            np.where(keep, u, -big).max(1),
+            np.where(keep, v, -big).max(1),
+        ],
+        -1,
+    )
+    valid = keep.any(1)
+    return np.where(valid[:, None], rect, 0.0), valid
+
+
+def _windows(rect, valid, H, W):
+    """Integer pixel windows ``[v0, v1) x [u0, u1)`` covering float rectangles (+1 px margin)."""
+    u0 = _uclip(np.floor(rect[:, 0]) - 1, 0, W).astype(np.int64)
+    v0 = _uclip(np.floor(rect[:, 1]) - 1, 0, H).astype(np.int64)
+    u1 = _uclip(np.ceil(rect[:, 2]) + 2, 0, W).astype(np.int64)
+    v1 = _uclip(np.ceil(rect[:, 3]) + 2, 0, H).astype(np.int64)
+    ok = valid & (u1 > u0) & (v1 > v0)
+    return np.stack([v0, v1, u0, u1], -1), ok
+
+
+def _sub(a: np.ndarray, v0, v1, u0, u1) -> np.ndarray:
+    """Window of a broadcastable ray component (axes of size 1 stay whole)."""
+    rs = slice(v0, v1) if a.shape[0] > 1 else slice(None)
+    cs = slice(u0, u1) if a.shape[1] > 1 else slice(None)
+    return a[rs, cs]
+
+
+# =====================================================================================
+# Rendering
+# =====================================================================================
+def render_view(
+    scene: sc.Scene,
+    rig: CameraRig,
+    *,
+    T_world_cam: np.ndarray | None = None,
+    time: float = 0.0,
+    camera: int = 2,
+) -> View:
+    """Renders one camera of the rig.
+
+    Args:
+      scene: the world.
+      rig: cameras (intrinsics, baseline); its ``mount_height`` must be the scene's.
+      T_world_cam: ``(4, 4)`` pose of the *left* camera (default: the scene's ego pose at
+        ``time``); the rotation must be about the y axis only (a level camera) and the camera
+        at height 0.
+      time: seconds (object positions).
+      camera: 2 (left) or 3 (right, ``rig.baseline`` to the right of the left camera); 0 and 1
+        alias 2 and 3 (they coincide in this rig).
+
+    Returns:
+      The :class:`View`.
+
+    Raises:
+      Jaxvision3dError: an unknown camera, a pose that is not level, or a rig mounted at
+        another height than the scene was generated for.
+    """
+    if camera not in (0, 1, 2, 3):
+        raise Jaxvision3dError(f"camera must be 2 (left) or 3 (right), got {camera!r}")
+    if T_world_cam is None:
+        T_world_cam = scene.ego_pose(time)
+    T_world_cam = camera_pose(np.asarray(T_world_cam, np.float64), rig, camera)
+    R = T_world_cam[:3, :3]
+    if abs(R[1, 1] - 1.0) > 1e-9 or abs(R[0, 1]) > 1e-9 or abs(R[2, 1]) > 1e-9:
+        raise Jaxvision3dError(
+            "the camera must be level: its rotation must be about the y axis only"
+        )
+    theta = float(np.arctan2(R[0, 2], R[0, 0]))
+    pos = T_world_cam[:3, 3]
+    if abs(pos[1]) > 1e-9:
+        raise Jaxvision3dError(
+            f"the camera must stay at height 0 (ground at y = mount_height), got {pos}"
+        )
+    if abs(rig.mount_height - scene.mount_height) > 1e-9:
+        raise Jaxvision3dError(
+            f"rig {rig.name!r} is mounted {rig.mount_height} m high but the scene was generated "
+            f"for {scene.mount_height} m; generate the scene with mount_height=rig.mount_height"
+        )
+    H, W = rig.height, rig.width
+    HW = H * W
+    rays = _rays(rig)
+    lit = scene.lighting
+    n_obj = scene.num_objects
+
+    # --- primitives in the camera frame ------------------------------------------------
+    prims = scene.primitives(time)
+    ct, st = np.cos(theta), np.sin(theta)
+    rel = prims.center - pos
+    cam_c = np.stack(
+        [ct * rel[:, 0] - st * rel[:, 2], rel[:, 1], st * rel[:, 0] + ct * rel[:, 2]], -1
+    )
+    cam_yaw = prims.yaw - theta
+    radius = np.linalg.norm(prims.half, axis=1)
+    dist = np.linalg.norm(cam_c, axis=1)
+    cast = (dist < _SHADOW_FAR) & ~np.isin(prims.material, _NO_SHADOW)
+    casters = (prims.half[cast], cam_c[cast], cam_yaw[cast])
+    keep = np.flatnonzero((dist - radius < _FAR) & (cam_c[:, 2] + radius > _NEAR))
+    prims = prims.select(keep)
+    cam_c, cam_yaw = cam_c[keep], cam_yaw[keep]
+    if rays.pinhole:
+        rect, rvalid = box_rectangles(_corners(cam_c, prims.half, cam_yaw), rig.K, near=_NEAR)
+        win, wok = _windows(rect, rvalid, H, W)
+    else:
+        win, wok = _fisheye_windows(rig, cam_c, radius[keep])
+    todo = np.flatnonzero(wok)
+    win = win[todo]
+    owner = prims.owner[todo]
+    cos_y, sin_y = np.cos(cam_yaw[todo]), np.sin(cam_yaw[todo])
+    center, half = cam_c[todo], prims.half[todo]
+
+    # Union windows of each object's parts (its amodal mask lives there).
+    obj_win = np.zeros((n_obj, 4), np.int64)
+    obj_win[:, 0], obj_win[:, 2] = H, W
+    own = owner >= 0
+    if own.any():
+        o = owner[own]
+        np.minimum.at(obj_win[:, 0], o, win[own, 0])
+        np.maximum.at(obj_win[:, 1], o, win[own, 1])
+        np.minimum.at(obj_win[:, 2], o, win[own, 2])
+        np.maximum.at(obj_win[:, 3], o, win[own, 3])
+    area = (win[:, 1] - win[:, 0]) * (win[:, 3] - win[:, 2])
+    obj_area = np.maximum(obj_win[:, 1] - obj_win[:, 0], 0) * np.maximum(
+        obj_win[:, 3] - obj_win[:, 2], 0
+    )
+    batched = np.where(own, obj_area[np.maximum(owner, 0)] <= _BATCH_AREA, area <= _BATCH_AREA)
+    if not rays.pinhole:
+        batched[:] = False
+
+    # --- z-buffer: ground, then boxes -------------------------------------------------
+    zbuf = np.array(np.broadcast_to(rays.t_ground, (H, W)), dtype=np.float32)
+    pid = np.full((H, W), -1, np.int32)
+    amodal = np.zeros(n_obj, np.int64)
+    amodal_masks: dict[int, np.ndarray] = {}
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        slabs = _ragged_slabs(rays, center, half, cos_y, sin_y, win) if rays.pinhole else None
+        for j in np.flatnonzero(~batched):
+            v0, v1, u0, u1 = (int(x) for x in win[j])
+            if slabs is not None:
+                colptr, rowptr, tn_xz, tf_xz, tn_y, tf_y = slabs
+                c0, r0 = colptr[j], rowptr[j]
+                cx_ = slice(c0, c0 + u1 - u0)
+                ry_ = slice(r0, r0 + v1 - v0)
+                tn = np.maximum(tn_xz[None, cx_], tn_y[ry_, None])
+                tf = np.minimum(tf_xz[None, cx_], tf_y[ry_, None])
+            else:
+                tn, tf = _slab_2d(rays, center[j], half[j], cos_y[j], sin_y[j], v0, v1, u0, u1)
+            hit = (tn <= tf) & (tn > _NEAR)
+            zw = zbuf[v0:v1, u0:u1]
+            closer = hit & (tn < zw)
+            np.copyto(zw, tn, where=closer)
+            np.copyto(pid[v0:v1, u0:u1], np.int32(j), where=closer)
+            o = owner[j]
+            if o >= 0:
+                ov0, ov1, ou0, ou1 = obj_win[o]
+                m = amodal_masks.get(o)
+                if m is None:
+                    m = amodal_masks[o] = np.zeros((ov1 - ov0, ou1 - ou0), bool)
+                m[v0 - ov0 : v1 - ov0, u0 - ou0 : u1 - ou0] |= hit
+        if batched.any():
+            _batched_pass(np.flatnonzero(batched), win, slabs, owner, zbuf, pid, amodal, W)
+    for o, m in amodal_masks.items():
+        amodal[o] = int(np.count_nonzero(m))
+    if not rays.pinhole:
+        zbuf[~rays.valid] = np.inf
+        pid[~rays.valid] = -1
+
+    # --- classification, geometry -----------------------------------------------------
+    zflat, pflat = zbuf.reshape(-1), pid.reshape(-1)
+    valid_flat = np.broadcast_to(rays.valid, (H, W)).reshape(-1)
+    box_idx = np.flatnonzero(pflat >= 0)
+    finite = np.isfinite(zflat)
+    ground_idx = np.flatnonzero(finite & (pflat < 0))
+    sky_idx = np.flatnonzero(~finite & valid_flat)
+    owner_flat = np.full(HW, -1, np.int32)
+    owner_flat[box_idx] = owner[pflat[box_idx]]
+    surface = np.zeros(HW, np.uint8)
+    surface[ground_idx] = 1
+    surface[box_idx] = np.where(owner_flat[box_idx] >= 0, 3, 2)
+    t_flat = np.where(finite, zflat, np.float32(0.0))
+    norm = np.broadcast_to(rays.norm, (H, W)).reshape(-1).astype(np.float32)
+    distance = t_flat * norm
+    depth = t_flat * np.broadcast_to(rays.dz, (H, W)).reshape(-1).astype(np.float32)
+    if not rays.pinhole:
+        depth = np.maximum(depth, 0.0)
+
+    # --- shading ------------------------------------------------------------------------
+    L = lit.sun
+    L_cam = np.array([ct * L[0] - st * L[2], L[1], st * L[0] + ct * L[2]])
+    colour = np.zeros((HW, 3), np.float32)
+    refl = np.zeros(HW, np.float32)
+    if sky_idx.size:
+        clouds = _textures(scene.seed)[1]
+        if rays.pinhole and H >= 4 * _SKY_FACTOR and W >= 4 * _SKY_FACTOR:
+            # The sky is smooth: shade it on a coarse grid and upsample bilinearly.
+            coarse = _sky_rays(rig)
+            Hc, Wc = coarse.valid.shape
+            rows = coarse.dy.shape[0]
+            small = np.empty((Hc, Wc, 3), np.float32)
+            small[:] = lit.sky_horizon.astype(np.float32)
+            small[:rows] = _sky_colour(
+                coarse, np.arange(rows * Wc), Wc, ct, st, lit, clouds
+            ).reshape(rows, Wc, 3)
+            full = cv2.resize(
+                small, (Wc * _SKY_FACTOR, Hc * _SKY_FACTOR), interpolation=cv2.INTER_LINEAR
+            )
+            colour[sky_idx] = full[:H, :W].reshape(-1, 3)[sky_idx]
+        else:
+            colour[sky_idx] = _sky_colour(rays, sky_idx, W, ct, st, lit, clouds)
+    if ground_idx.size:
+        colour[ground_idx], refl[ground_idx] = _shade_ground(
+            scene, rig, rays, ground_idx, zflat, distance, casters, L_cam, ct, st, pos
+        )
+    if box_idx.size:
+        # Sorted by material, so that each material's code works on a contiguous slice.
+        mat_px = prims.material[todo][pflat[box_idx]].astype(np.uint8)
+        order = np.argsort(mat_px, kind="stable")
+        box_idx = box_idx[order]
+        colour[box_idx], refl[box_idx] = _shade_boxes(
+            scene,
+            rig,
+            rays,
+            box_idx,
+            mat_px[order],
+            pflat,
+            zflat,
+            distance,
+            prims.select(todo),
+            center,
+            cos_y,
+            sin_y,
+            L_cam,
+        )
+    image = cv2.convertScaleAbs(colour.reshape(H, W, 3), alpha=255.0 * lit.exposure)
+    if not rays.pinhole:
+        image[~rays.valid] = 0
+
+    # --- per-object visibility ----------------------------------------------------------
+    vis_idx = box_idx[owner_flat[box_idx] >= 0]
+    o = owner_flat[vis_idx]
+    visible = np.bincount(o, minlength=n_obj).astype(np.int64)
+    vbox = np.full((n_obj, 4), np.nan)
+    if vis_idx.size:
+        vv, uu = np.divmod(vis_idx, W)
+        lo_u = np.full(n_obj, W, np.int64)
+        lo_v = np.full(n_obj, H, np.int64)
+        hi_u = np.full(n_obj, -1, np.int64)
+        hi_v = np.full(n_obj, -1, np.int64)
+        np.minimum.at(lo_u, o, uu)
+        np.minimum.at(lo_v, o, vv)
+        np.maximum.at(hi_u, o, uu)
+        np.maximum.at(hi_v, o, vv)
+        seen = visible > 0
+        edges = np.stack([lo_u - 0.5, lo_v - 0.5, hi_u + 0.5, hi_v + 0.5], -1)
+        edges[:, [0, 2]] = _uclip(edges[:, [0, 2]], 0.0, W - 1.0)
+        edges[:, [1, 3]] = _uclip(edges[:, [1, 3]], 0.0, H - 1.0)
+        vbox[seen] = edges[seen]
+    return View(
+        image=image,
+        depth=depth.reshape(H, W),
+        distance=distance.reshape(H, W),
+        instance=owner_flat.reshape(H, W),
+        surface=surface.reshape(H, W),
+        reflectance=refl.reshape(H, W),
+        amodal_pixels=np.maximum(amodal, visible),
+        visible_pixels=visible,
+        visible_box=vbox,
+        T_world_cam=T_world_cam,
+        time=float(time),
+    )
+
+
+def _shade_ground(scene, rig, rays, idx, zflat, distance, casters, L_cam, ct, st, pos):
+    """Colour ``(N, 3)`` (fogged) and albedo luminance ``(N,)`` of ground pixels ``idx``."""
+    lit = scene.lighting
+    f32 = np.float32
+    W = rig.width
+    tex_fine, tex_coarse = _textures(scene.seed)
+    dx, dy, dz, n = _ray_at(rays, idx, W)
+    t = zflat[idx]
+    albedo = _ground_albedo(scene, rays, dx, dy, dz, n, t, ct, st, pos, tex_fine, tex_coarse)
+    sun = f32(max(-L_cam[1], 0.0))
+    if lit.shadows and lit.sun[1] < -1e-3 and casters[0].shape[0]:
+        shadow = np.zeros((rig.height, W), f32)
+        _ground_shadows(shadow, *casters, rays, rig, L_cam, scene.mount_height)
+        light = sun * (f32(1.0) - shadow.reshape(-1)[idx])
+    else:
+        light = np.full(idx.size, sun, f32)
+    fog = np.exp(-distance[idx] * f32(1.0 / lit.fog_distance))
+    out = np.empty((idx.size, 3), f32)
+    for c in range(3):
+        # (albedo * (ambient + sun * light) - horizon) * fog + horizon
+        h = f32(lit.sky_horizon[c])
+        out[:, c] = (
+            albedo[:, c] * (f32(lit.ambient[c]) + f32(lit.sun_color[c]) * light) - h
+        ) * fog + h
+    return out, albedo.mean(-1)
+
+
+def _shade_boxes(
+    scene, rig, rays, idx, mat, pflat, zflat, distance, prims, center, cos_y, sin_y, L_cam
+):
+    """Colour ``(N, 3)`` (fogged) and albedo luminance ``(N,)`` of box pixels ``idx``."""
+    lit = scene.lighting
+    f32 = np.float32
+    dx, dy, dz, n = _ray_at(rays, idx, rig.width)
+    k = pflat[idx]
+    col, alb = _box_shading(
+        prims,
+        k,
+        mat,
+        zflat[idx],
+        dx,
+        dy,
+        dz,
+        n,
+        center,
+        cos_y,
+        sin_y,
+        L_cam,
+        lit,
+        rays.focal,
+        _textures(scene.seed)[0],
+    )
+    fog = np.exp(-distance[idx] * f32(1.0 / lit.fog_distance))
+    for c in range(3):
+        h = f32(lit.sky_horizon[c])
+        col[:, c] = (col[:, c] - h) * fog + h
+    return col, alb
+
+
+def _ray_at(rays: _Rays, idx: np.ndarray, W: int):
+    """float32 ray components and norms ``(N,)`` of flat pixel indices."""
+    if rays.pinhole:
+        v, u = np.divmod(idx, W)
+        dx = rays.dx1[u]
+        dy = rays.dy1[v]
+        dz = np.ones(idx.size, np.float32)
+        n = np.sqrt(dx * dx + dy * dy + 1.0)
+        return dx, dy, dz, n
+    dx = rays.dx.reshape(-1)[idx].astype(np.float32)
+    dy = rays.dy.reshape(-1)[idx].astype(np.float32)
+    dz = rays.dz.reshape(-1)[idx].astype(np.float32)
+    return dx, dy, dz, np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+def _ragged_slabs(rays, center, half, cos_y, sin_y, win):
+    """Pinhole slab intervals of boxes over their windows, separated into columns and rows.
+
+    The ray of column ``u`` and row ``v`` is ``(dx[u], dy[v], 1)``; in a box's frame (a yaw
+    about y) its x and z components depend on ``u`` only and its y component on ``v`` only, so the
+    entry/exit parameters of the x and z slabs are per column and those of the y slab per row.
+    Box ``j``'s columns ``u0..u1`` are entries ``colptr[j] ..`` of the column tables, its rows
+    entries ``rowptr[j] ..`` of the row tables.
+
+    Returns:
+      ``(colptr, rowptr, tn_xz, tf_xz, tn_y, tf_y)``; the tables are float32.
+    """
+    f32 = np.float32
+    widths = win[:, 3] - win[:, 2]
+    heights = win[:, 1] - win[:, 0]
+    colptr = np.concatenate([[0], np.cumsum(widths)])
+    rowptr = np.concatenate([[0], np.cumsum(heights)])
+    B = win.shape[0]
+    pc = np.repeat(np.arange(B), widths)
+    u = np.arange(colptr[-1]) - colptr[pc] + win[pc, 2]
+    DX = rays.dx[0, u]
+    c, s = cos_y[pc], sin_y[pc]
+    cx, cz = center[pc, 0], center[pc, 2]
+    hx, hz = half[pc, 0], half[pc, 2]
+    olx = -(c * cx - s * cz)
+    olz = -(s * cx + c * cz)
+    ix = 1.0 / (c * DX - s)
+    iz = 1.0 / (s * DX + c)
+    ax, bx = (-hx - olx) * ix, (hx - olx) * ix
+    az, bz = (-hz - olz) * iz, (hz - olz) * iz
+    tn_xz = np.maximum(np.minimum(ax, bx), np.minimum(az, bz)).astype(f32)
+    tf_xz = np.minimum(np.maximum(ax, bx), np.maximum(az, bz)).astype(f32)
+    pr = np.repeat(np.arange(B), heights)
+    v = np.arange(rowptr[-1]) - rowptr[pr] + win[pr, 0]
+    iy = 1.0 / rays.dy[v, 0]
+    cy, hy = center[pr, 1], half[pr, 1]
+    ay, by = (cy - hy) * iy, (cy + hy) * iy
+    return (
+        colptr,
+        rowptr,
+        tn_xz,
+        tf_xz,
+        np.minimum(ay, by).astype(f32),
+        np.maximum(ay, by).astype(f32),
+    )
+
+
+def _batched_pass(sel, win, slabs, owner, zbuf, pid, amodal, W):
+    """Ray-casts many small boxes at once over (pixel, box) pairs (pinhole only).
+
+    Depth resolution with ``np.minimum.at`` gives the same z-buffer as drawing the boxes one by
+    one; amodal pixel counts are per object over the union of its parts.
+    """
+    colptr, rowptr, tn_xz, tf_xz, tn_y, tf_y = slabs
+    r, c, box = _window_pairs(win, sel)
+    ci = colptr[box] + c
+    ri = rowptr[box] + r
+    tn = np.maximum(tn_xz[ci], tn_y[ri])
+    tf = np.minimum(tf_xz[ci], tf_y[ri])
+    hit = (tn <= tf) & (tn > _NEAR)
+    box, tn = box[hit], tn[hit]
+    px = (win[box, 0] + r[hit]) * W + win[box, 2] + c[hit]
+    zflat, pflat = zbuf.reshape(-1), pid.reshape(-1)
+    np.minimum.at(zflat, px, tn)
+    won = tn == zflat[px]
+    pflat[px[won]] = box[won]
+    o = owner[box]
+    mine = o >= 0
+    if mine.any():
+        keys = np.unique(o[mine].astype(np.int64) * zflat.size + px[mine])
+        amodal += np.bincount(keys // zflat.size, minlength=amodal.size)
+
+
+def _slab_2d(rays, center, half, c, s, v0, v1, u0, u1):
+    """Slab intervals ``(tn, tf)`` of one box over a pixel window, for any ray field."""
+    cx, cy, cz = center
+    hx, hy, hz = half
+    olx, oly, olz = -(c * cx - s * cz), -cy, -(s * cx + c * cz)
+    DX = _sub(rays.dx, v0, v1, u0, u1)
+    DY = _sub(rays.dy, v0, v1, u0, u1)
+    DZ = _sub(rays.dz, v0, v1, u0, u1)
+    ix, iy, iz = 1.0 / (c * DX - s * DZ), 1.0 / DY, 1.0 / (s * DX + c * DZ)
+    ax, bx = (-hx - olx) * ix, (hx - olx) * ix
+    ay, by = (-hy - oly) * iy, (hy - oly) * iy
+    az, bz = (-hz - olz) * iz, (hz - olz) * iz
+    tn = np.maximum(np.maximum(np.minimum(ax, bx), np.minimum(az, bz)), np.minimum(ay, by))
+    tf = np.minimum(np.minimum(np.maximum(ax, bx), np.maximum(az, bz)), np.maximum(ay, by))
+    return tn.astype(np.float32), tf.astype(np.float32)
+
+
+def _fisheye_windows(rig, center, radius):
+    """Conservative pixel windows of boxes for a general ray field (fisheye).
+
+    Pixels are grouped in 16 x 16 tiles with a bounding cone of their unit rays; a box (its
+    bounding sphere) can only be hit from tiles whose cone meets the sphere's cone. The window
+    is the rectangle of those tiles.
+    """
+    H, W = rig.height, rig.width
+    axes, cos_r, tv, tu, ts = _tile_cones(rig)
+    d = np.linalg.norm(center, axis=1)
+    inside = d <= radius + _NEAR
+    cdir = center / np.maximum(d, 1e-9)[:, None]
+    ang_s = np.arcsin(np.clip(radius / np.maximum(d, 1e-9), 0.0, 1.0))
+    # Angle between a tile's axis and the box direction vs the sum of the two half-angles.
+    ang = np.arccos(np.clip(cdir @ axes.T, -1.0, 1.0))  # (P, T)
+    ang_t = np.arccos(np.clip(cos_r, -1.0, 1.0))[None, :]
+    meet = (ang <= ang_t + ang_s[:, None] + 1e-6) | inside[:, None]
+    big = 1 << 30
+    win = np.zeros((center.shape[0], 4), np.int64)
+    win[:, 0] = np.where(meet, tv[None, :], big).min(1)
+    win[:, 1] = np.minimum(np.where(meet, tv[None, :] + ts, -1).max(1), H)
+    win[:, 2] = np.where(meet, tu[None, :], big).min(1)
+    win[:, 3] = np.minimum(np.where(meet, tu[None, :] + ts, -1).max(1), W)
+    ok = meet.any(1)
+    win[~ok] = 0
+    return win, ok
+
+
+@functools.lru_cache(maxsize=4)
+def _tile_cones(rig: CameraRig, ts: int = 16):
+    """Per 16 x 16 tile with valid rays: unit axis, cosine of its half-angle, top-left pixel."""
+    rays = _rays(rig)
+    H, W = rig.height, rig.width
+    d = np.stack(np.broadcast_arrays(rays.dx, rays.dy, rays.dz), -1).reshape(H, W, 3)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    valid = np.broadcast_to(rays.valid, (H, W))
+    axes, cos_r, tv, tu = [], [], [], []
+    for v0 in range(0, H, ts):
+        for u0 in range(0, W, ts):
+            ok = valid[v0 : v0 + ts, u0 : u0 + ts].reshape(-1)
+            if not ok.any():
+                continue
+            blk = d[v0 : v0 + ts, u0 : u0 + ts].reshape(-1, 3)[ok]
+            a = blk.mean(0)
+            a /= np.linalg.norm(a)
+            axes.append(a)
+            cos_r.append(float(np.clip((blk @ a).min(), -1.0, 1.0)))
+            tv.append(v0)
+            tu.append(u0)
+    return np.array(axes), np.array(cos_r), np.array(tv), np.array(tu), ts
+
+
+# =====================================================================================
+# Texturing helpers
+# =====================================================================================
+def _uclip(x, lo, hi):
+    """``np.clip`` without its Python-level dispatch (these helpers are hot)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+def _band(x, lo, hi, fp):
+    """Box-filtered indicator of ``lo <= x < hi`` with filter width ``fp``."""
+    return _uclip((np.minimum(x + 0.5 * fp, hi) - np.maximum(x - 0.5 * fp, lo)) / fp, 0.0, 1.0)
+
+
+def _step(x, edge, fp):
+    """Box-filtered indicator of ``x >= edge``."""
+    return _uclip((x - edge) / fp + 0.5, 0.0, 1.0)
+
+
+def _pulse(x, period, lo, hi, fp):
+    """Box-filtered indicator of ``lo <= (x mod period) < hi`` (filter width ``fp``).
+
+    Exact box filtering through the integral of the periodic indicator: far away (``fp`` over
+    the period) it tends to the duty cycle ``(hi - lo) / period`` instead of aliasing.
+    """
+    f32 = np.float32
+    width, inv = f32(hi - lo), f32(1.0 / period)
+
+    def integral(y):
+        n = np.floor(y * inv)
+        r = y - n * f32(period) - f32(lo)
+        return n * width + np.minimum(np.maximum(r, f32(0.0)), width)
+
+    h = f32(0.5) * fp
+    return np.minimum((integral(x + h) - integral(x - h)) / fp, f32(1.0))
+
+
+def _lerp(a, b, w):
+    """``a + (b - a) w``: colours ``(N, 3)`` or ``(3,)``, weights ``(N,)``."""
+    return a + (b - a) * w[:, None]
+
+
+def _sky_colour(rays, idx, W, ct, st, lit, tex):
+    dx, dy, dz, n = _ray_at(rays, idx, W)
+    elev = _uclip(-dy / n, 0.0, 1.0)
+    col = _lerp(
+        lit.sky_horizon.astype(np.float32), lit.sky_zenith.astype(np.float32), np.sqrt(elev)
+    )
+    # Clouds on a plane 1 km up, in world directions (fixed as the camera translates).
+    wx = ct * dx + st * dz
+    wz = -st * dx + ct * dz
+    k = 1000.0 / np.maximum(-dy, 0.02 * n)
+    fp = k * n / 40.0 / rays.focal / np.sqrt(np.maximum(elev, 0.02))
+    cloud = tex.sample(wx * k / 40.0, wz * k / 40.0, fp)
+    cloud = _uclip(cloud * 0.5 + 0.1, 0.0, 1.0) * _uclip(elev * 4.0, 0.0, 1.0)
+    return _lerp(col, np.full(3, 0.95, np.float32), 0.6 * cloud).astype(np.float32)
+
+
+def _ground_albedo(scene, rays, dx, dy, dz, n, t, ct, st, pos, tex_fine, tex_coarse):
+    """Albedo ``(N, 3)`` float32 of ground pixels: road, markings, kerbs, sidewalk, verge.
+
+    The cross-section is split in three zones by ``|d|`` (carriageway, kerb + sidewalk, verge);
+    each pixel evaluates the patterns of the zones its footprint touches, and zone boundaries are
+    box-filtered, so the result equals evaluating every layer everywhere.
+    """
+    road = scene.road
+    f32 = np.float32
+    xc, zc = t * dx, t * dz
+    X = ct * xc + st * zc + pos[0]
+    Z = -st * xc + ct * zc + pos[2]
+    # Footprint of one pixel on the ground (geometric mean of the two axes), metres.
+    fp = np.maximum((t * n / f32(rays.focal)) / np.sqrt(np.maximum(dy / n, f32(0.02))), f32(1e-3))
+    s, d = road.sd(X, Z)
+    ad = np.abs(d)
+    left = d < 0
+    fine = tex_fine.sample(X * f32(25.0), Z * f32(25.0), fp * f32(25.0))
+    # Large patches (5-20 m): a smooth analytic field, cheaper than a second noise lookup and
+    # free of aliasing at these scales.
+    coarse = tex_coarse.sample(X * f32(1.25) + f32(31.0), Z * f32(1.25) + f32(17.0), fp * f32(1.25))
+
+    def side(f, sel=slice(None)):
+        a, b = f32(f(0)), f32(f(1))
+        return a if a == b else np.where(left[sel], b, a)
+
+    kerb0 = side(road.kerb_start)
+    verge0 = side(road.verge_start)
+    half = f32(road.half_width)
+    col = np.zeros((s.size, 3), f32)
+
+    def add(sel, weight, brightness, tint):
+        g = (weight * brightness).astype(f32)
+        for c in range(3):
+            col[sel, c] += g * f32(tint[c])
+
+    # --- carriageway: asphalt, bike lanes, markings (weight: 1 - kerb coverage).
+    w_road = f32(1.0) - _step(ad, kerb0, fp)
+    sel = np.flatnonzero(w_road > 0)
+    if sel.size:
+        a_, s_, f_, fn, co = ad[sel], s[sel], fp[sel], fine[sel], coarse[sel]
+        w = w_road[sel]
+        layers = [(None, f32(scene.asphalt_tone) * (1.0 + 0.12 * fn + 0.10 * co), (1.0, 1.0, 1.03))]
+        bike_w = side(lambda i: road.sides[i].bike, sel)
+        if road.sides[0].bike > 0 or road.sides[1].bike > 0:
+            layers.append(
+                (
+                    _band(a_, half, half + bike_w, f_) * (bike_w > 0),
+                    1.0 + 0.08 * fn,
+                    (0.45, 0.22, 0.2),
+                )
+            )
+        dash = _pulse(s_, 9.0, 0.0, 3.0, f_)
+        mark = _band(a_, 0.0, 0.07, f_) * dash if road.lanes == 1 else _band(a_, 0.05, 0.17, f_)
+        for k in range(1, road.lanes):
+            lane = f32(k * road.lane_width)
+            mark = np.maximum(mark, _band(a_, lane - 0.07, lane + 0.07, f_) * dash)
+        mark = np.maximum(mark, _band(a_, half - 0.22, half - 0.07, f_))
+        if road.sides[0].bike > 0 or road.sides[1].bike > 0:
+            mark = np.maximum(
+                mark, _band(a_, half + bike_w - 0.12, half + bike_w, f_) * (bike_w > 0)
+            )
+        layers.append((f32(0.9) * mark, 1.0 + 0.05 * fn, (0.85, 0.85, 0.82)))
+        remaining = w
+        for alpha, brightness, tint in reversed(layers):
+            if alpha is None:
+                add(sel, remaining, brightness, tint)
+            else:
+                add(sel, remaining * alpha, brightness, tint)
+                remaining = remaining * (f32(1.0) - alpha)
+    # --- kerb and sidewalk (weight: kerb coverage - verge coverage).
+    w_verge = _step(ad, verge0, fp)
+    w_side = _step(ad, kerb0, fp) - w_verge
+    sel = np.flatnonzero(w_side > 0)
+    if sel.size:
+        a_, s_, f_, fn, co = ad[sel], s[sel], fp[sel], fine[sel], coarse[sel]
+        walk0 = side(road.sidewalk_start, sel)
+        a_walk = _step(a_, walk0, f_)
+        kerb = 0.55 * (1.0 - 0.25 * _pulse(s_, 1.0, 0.0, 0.04, f_)) * (1.0 + 0.06 * fn)
+        grout = np.maximum(_pulse(s_, 0.5, 0.0, 0.03, f_), _pulse(a_ - walk0, 0.5, 0.0, 0.03, f_))
+        pave = 0.52 * (1.0 + 0.08 * fn + 0.06 * co) * (1.0 - 0.3 * grout)
+        w = w_side[sel]
+        add(sel, w * (f32(1.0) - a_walk), kerb, (1.0, 1.0, 0.97))
+        add(sel, w * a_walk, pave, (1.0, 0.96, 0.9))
+    # --- verge: grass with dirt patches.
+    sel = np.flatnonzero(w_verge > 0)
+    if sel.size:
+        dirt = _uclip(coarse[sel] * f32(0.6) + f32(0.4), f32(0.0), f32(1.0))
+        bright = w_verge[sel] * (1.0 + 0.25 * fine[sel])
+        add(sel, bright, f32(1.0) - dirt, (0.20, 0.30, 0.11))
+        add(sel, bright, dirt, (0.36, 0.31, 0.24))
+    return _uclip(col, f32(0.0), f32(1.0))
+
+
+def _ground_shadows(shadow, half, center, yaw, rays, rig, L, mh):
+    """Accumulates sun-shadow coverage (0..1) of the ground from boxes (camera frame).
+
+    A ground point is shadowed by a box when its ray towards the sun crosses the box (see
+    :func:`_shadow_coverage`). The pixels tested for a box are the window of its shadow: the
+    rectangle of its 8 corners moved along the sun direction onto ``y = mh``. Values are only
+    meaningful on ground pixels.
+    """
+    corners = _corners(center, half, yaw)  # (S, 8, 3)
+    lam = (mh - corners[..., 1]) / (-L[1])
+    sx = corners[..., 0] - lam * L[0]
+    sz = corners[..., 2] - lam * L[2]
+    H, W = shadow.shape
+    if rays.pinhole:
+        near = 0.2
+        i, j = np.triu_indices(8, 1)
+        za, zb = sz[:, i], sz[:, j]
+        cross = (za >= near) != (zb >= near)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = np.where(cross, (near - za) / np.where(cross, zb - za, 1.0), 0.0)
+        xc = sx[:, i] + tt * (sx[:, j] - sx[:, i])
+        px = np.concatenate([sx, xc], 1)
+        pz = np.concatenate([sz, np.full_like(xc, near)], 1)
+        ok = np.concatenate([sz >= near, cross], 1)
+        zsafe = np.where(ok, pz, 1.0)
+        u = rig.fx * px / zsafe + rig.cx
+        v = rig.fy * mh / zsafe + rig.cy
+        big = 1e30
+        rect = np.stack(
+            [
+                np.where(ok, u, big).min(1),
+                np.where(ok, v, big).min(1),
+                np.where(ok, u, -big).max(1),
+                np.where(ok, v, -big).max(1),
+            ],
+            -1,
+        )
+        win, wok = _windows(_uclip(rect, -1e6, 1e6), ok.any(1), H, W)
+    else:
+        win = np.tile(np.array([0, H, 0, W]), (sx.shape[0], 1))
+        wok = np.ones(sx.shape[0], bool)
+    # In the box frame the shadow ray of ground point g is o + lam * (R^T L) with
+    # o = R^T (g - c); its chord through the box (clipped at lam >= 0) gives a soft coverage.
+    c, s = np.cos(yaw), np.sin(yaw)
+    dlx = c * L[0] - s * L[2]
+    dlz = s * L[0] + c * L[2]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        ix, iz, iy = 1.0 / dlx, 1.0 / dlz, 1.0 / L[1]
+        oly = mh - center[:, 1]
+        y1, y2 = (-half[:, 1] - oly) * iy, (half[:, 1] - oly) * iy
+        tny, tfy = np.minimum(y1, y2), np.maximum(y1, y2)
+        params = (center[:, 0], center[:, 2], half[:, 0], half[:, 2], c, s, ix, iz, tny, tfy)
+        area = (win[:, 1] - win[:, 0]) * (win[:, 3] - win[:, 2])
+        small = wok & (area <= _BATCH_AREA)
+        for k in np.flatnonzero(wok & ~small):
+            v0, v1, u0, u1 = (int(x) for x in win[k])
+            T = rays.t_ground[v0:v1, :] if rays.pinhole else rays.t_ground[v0:v1, u0:u1]
+            X = T * _sub(rays.dx, v0, v1, u0, u1)
+            Z = T * _sub(rays.dz, v0, v1, u0, u1)
+            cov = _shadow_coverage(X, Z, *(p_[k] for p_ in params))
+            sw = shadow[v0:v1, u0:u1]
+            np.maximum(sw, cov, out=sw)
+        sel = np.flatnonzero(small)
+        if sel.size:
+            r, cidx, box = _window_pairs(win, sel)
+            v, u = win[box, 0] + r, win[box, 2] + cidx
+            if rays.pinhole:
+                T = rays.t_ground[v, 0]
+                X, Z = T * rays.dx1[u], T
+            else:
+                T = rays.t_ground[v, u]
+                X, Z = T * rays.dx[v, u], T * rays.dz[v, u]
+            cov = _shadow_coverage(X, Z, *(p_[box] for p_ in params)).astype(np.float32)
+            np.maximum.at(shadow.reshape(-1), v * W + u, cov)
+
+
+def _shadow_coverage(X, Z, cx, cz, hx, hz, c, s, ix, iz, tny, tfy):
+    """Soft shadow coverage in [0, 1] of ground points (camera-frame ``X, Z``) by one box.
+
+    The coverage is the chord of the point's shadow ray through the box (metres along the ray,
+    clipped to the part towards the sun) divided by a 0.12 m penumbra, at most 1. Broadcasts:
+    box parameters may be scalars (one box) or arrays matching ``X`` (point-box pairs).
+    """
+    rx, rz = X - cx, Z - cz
+    olx = c * rx - s * rz
+    olz = s * rx + c * rz
+    x1, x2 = (-hx - olx) * ix, (hx - olx) * ix
+    z1, z2 = (-hz - olz) * iz, (hz - olz) * iz
+    tn = np.maximum(np.maximum(np.minimum(x1, x2), np.minimum(z1, z2)), np.maximum(tny, 0.0))
+    tf = np.minimum(np.minimum(np.maximum(x1, x2), np.maximum(z1, z2)), tfy)
+    return _uclip((tf - tn) * (1.0 / 0.12), 0.0, 1.0).astype(np.float32)
+
+
+def _window_pairs(win, sel):
+    """(row, column, box) of every pixel of the windows ``win[sel]`` (relative coordinates)."""
+    heights = win[sel, 1] - win[sel, 0]
+    widths = win[sel, 3] - win[sel, 2]
+    areas = heights * widths
+    start = np.concatenate([[0], np.cumsum(areas)[:-1]])
+    pj = np.repeat(np.arange(sel.size), areas)
+    local = np.arange(int(areas.sum())) - start[pj]
+    wj = widths[pj]
+    r = local // wj
+    return r, local - r * wj, sel[pj]
+
+
+def _box_shading(prims, k, mat, t, dx, dy, dz, n, center, cos_y, sin_y, L_cam, lit, focal, tex):
+    """Shaded colour ``(N, 3)`` (before fog) and albedo luminance ``(N,)`` of box pixels.
+
+    ``k`` indexes ``prims`` (and ``center``, ``cos_y``, ``sin_y``); ``mat`` are the pixels'
+    materials, sorted.
+    """
+    f32 = np.float32
+    # One gather of every per-box parameter: rows of a (12, B) table, columns picked by k.
+    table = np.concatenate(
+        [cos_y[None], sin_y[None], center.T, prims.half.T, prims.seed[None], prims.colour.T]
+    ).astype(f32)
+    g = np.take(table, k, axis=1)
+    c, s = g[0], g[1]
+    rx = t * dx - g[2]
+    ry = t * dy - g[3]
+    rz = t * dz - g[4]
+    lx = c * rx - s * rz
+    lz = s * rx + c * rz
+    half = g[5:8]
+    ax_ = np.abs(lx) / half[0]
+    ay_ = np.abs(ry) / half[1]
+    az_ = np.abs(lz) / half[2]
+    axis = np.where((ax_ >= ay_) & (ax_ >= az_), 0, np.where(ay_ >= az_, 1, 2))
+    coord = np.where(axis == 0, lx, np.where(axis == 1, ry, lz))
+    sign = np.where(coord >= 0, f32(1.0), f32(-1.0))
+    face = (2 * axis + (sign < 0)).astype(np.int8)
+    # Normal in the camera frame: the box axis e_axis * sign rotated by the yaw.
+    nlx = np.where(axis == 0, sign, f32(0.0))
+    nly = np.where(axis == 1, sign, f32(0.0))
+    nlz = np.where(axis == 2, sign, f32(0.0))
+    nxc = c * nlx + s * nlz
+    nzc = -s * nlx + c * nlz
+    # Face coordinates: (a, b) metres from the face centre, (an, bn) in [0, 1].
+    a = np.where(axis == 0, lz, lx)
+    b = np.where(axis == 1, lz, ry)
+    ha = np.where(axis == 0, half[2], half[0])
+    hb = np.where(axis == 1, half[2], half[1])
+    an = _uclip((a + ha) / (2 * ha), 0.0, 1.0)
+    bn = _uclip((b + hb) / (2 * hb), 0.0, 1.0)
+    cosi = np.abs(nxc * dx + nly * dy + nzc * dz) / n
+    fp = np.maximum((t * n / f32(focal)) / np.sqrt(np.maximum(cosi, 0.05)), 1e-3)
+    seed = g[8]
+    # Noise on structures only (materials >= MAT_BUILDING, the tail of the sorted pixels);
+    # road users are smooth paint and cloth.
+    noise = np.zeros(k.size, f32)
+    i0 = int(np.searchsorted(mat, sc.MAT_BUILDING))
+    if i0 < k.size:
+        st_ = slice(i0, None)
+        noise[st_] = tex.sample(
+            a[st_] * f32(20.0) + seed[st_] + face[st_].astype(f32) * f32(37.0),
+            b[st_] * f32(20.0) + f32(0.5) * seed[st_],
+            fp[st_] * f32(20.0),
+        )
+    base = np.ascontiguousarray(g[9:12].T)
+    albedo, emission = _materials(mat, face, an, bn, a, b, ha, hb, base, noise, fp, seed)
+    ndl = np.maximum(nxc * f32(L_cam[0]) + nly * f32(L_cam[1]) + nzc * f32(L_cam[2]), 0.0)
+    sky_w = f32(0.75) - f32(0.25) * nly
+    colour = np.empty_like(albedo)
+    for ch in range(3):
+        irr = f32(lit.ambient[ch]) * sky_w + f32(lit.sun_color[ch]) * ndl
+        np.multiply(albedo[:, ch], irr, out=colour[:, ch])
+    if emission is not None:
+        colour += emission
+    return colour, albedo.mean(-1)
+
+
+def _rect(an, bn, a0, a1, b0, b1):
+    return (an >= a0) & (an < a1) & (bn >= b0) & (bn < b1)
+
+
+_GLASS = np.array([0.10, 0.12, 0.16], np.float32)
+
+
+def _materials(mat, face, an, bn, a, b, ha, hb, base, noise, fp, seed):
+    """Per-material appearance: front/back cues (lights, windscreens, faces) and facades.
+
+    The pixels are sorted by material (``mat`` ascending); each material paints its own
+    contiguous slice.
+
+    Returns:
+      ``(albedo (N, 3), emission (N, 3) or None)`` float32.
+    """
+    albedo = base * (1.0 + 0.04 * noise)[:, None]
+    emission = None
+    bounds = np.searchsorted(mat, np.arange(sc.NUM_MATERIALS + 1))
+    for m in range(sc.NUM_MATERIALS):
+        i0, i1 = int(bounds[m]), int(bounds[m + 1])
+        if i1 == i0 or m not in _MATERIAL_FNS:
+            continue
+        sel = slice(i0, i1)
+        g = _Group(
+            sel,
+            face[sel],
+            an[sel],
+            bn[sel],
+            a[sel],
+            b[sel],
+            ha[sel],
+            hb[sel],
+            fp[sel],
+            seed[sel],
+            noise[sel],
+        )
+        emit = _MATERIAL_FNS[m](g, albedo)
+        if emit is not None:
+            if emission is None:
+                emission = np.zeros_like(albedo)
+            mask, value = emit
+            emission[sel][mask] = value
+    return _uclip(albedo, 0.0, 1.0), emission
+
+
+@dataclasses.dataclass
+class _Group:
+    """Face data of the pixels of one material (``sel`` slices the full arrays)."""
+
+    sel: slice
+    face: np.ndarray
+    an: np.ndarray
+    bn: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    ha: np.ndarray
+    hb: np.ndarray
+    fp: np.ndarray
+    seed: np.ndarray
+    noise: np.ndarray
+
+    @property
+    def front(self):
+        return self.face == 0
+
+    @property
+    def back(self):
+        return self.face == 1
+
+    @property
+    def top(self):
+        return self.face == 3
+
+    @property
+    def side(self):
+        return self.face >= 4
+
+    def rect(self, a0, a1, b0, b1):
+        return _rect(self.an, self.bn, a0, a1, b0, b1)
+
+
+def _put(albedo, g, mask, colour):
+    if mask.any():
+        albedo[g.sel][mask] = colour if np.ndim(colour) == 1 else colour[mask]
+
+
+def _scale(albedo, g, mask, factor):
+    if mask.any():
+        albedo[g.sel][mask] *= factor
+
+
+def _m_paint(g, albedo):
+    front, back = g.front, g.back
+    _scale(albedo, g, back, 0.7)
+    _scale(albedo, g, g.side & (g.bn > 0.85), 0.45)
+    _put(albedo, g, front & g.rect(0.33, 0.67, 0.15, 0.5), np.array([0.06, 0.06, 0.07]))
+    _put(albedo, g, (front | back) & (g.bn > 0.82), np.array([0.12, 0.12, 0.13]))
+    _put(albedo, g, (front | back) & g.rect(0.4, 0.6, 0.55, 0.8), np.array([0.85, 0.85, 0.8]))
+    head = front & (g.rect(0.05, 0.27, 0.1, 0.4) | g.rect(0.73, 0.95, 0.1, 0.4))
+    tail = back & (g.rect(0.03, 0.22, 0.08, 0.42) | g.rect(0.78, 0.97, 0.08, 0.42))
+    _put(albedo, g, head, np.array([0.95, 0.95, 0.88]))
+    _put(albedo, g, tail, np.array([0.7, 0.05, 0.04]))
+    _put(albedo, g, g.face == 2, np.array([0.05, 0.05, 0.05]))
+    emit = np.where(head[:, None], np.array([0.12, 0.12, 0.1], np.float32), 0.0)
+    emit = emit + np.where(tail[:, None], np.array([0.1, 0.0, 0.0], np.float32), 0.0)
+    return (head | tail), emit[head | tail]
+
+
+def _glass(g):
+    return _GLASS[None, :] * (1.0 + 1.2 * (1.0 - g.bn))[:, None]
+
+
+def _m_cabin(g, albedo):
+    glass = _glass(g)
+    _put(albedo, g, g.front & g.rect(0.06, 0.94, 0.08, 0.97), glass)
+    _put(albedo, g, g.back & g.rect(0.12, 0.88, 0.15, 0.85), 0.6 * glass)
+    _put(
+        albedo, g, g.side & (g.rect(0.05, 0.47, 0.12, 0.92) | g.rect(0.53, 0.93, 0.12, 0.92)), glass
+    )
+
+
+def _m_van_upper(g, albedo):
+    glass = _glass(g)
+    _put(albedo, g, g.front & g.rect(0.05, 0.95, 0.05, 0.8), glass)
+    _put(albedo, g, g.side & g.rect(0.78, 0.97, 0.1, 0.55), glass)
+    rear_win = g.back & (g.rect(0.08, 0.47, 0.08, 0.4) | g.rect(0.53, 0.92, 0.08, 0.4))
+    _put(albedo, g, rear_win, 0.6 * glass)
+    _scale(albedo, g, g.back & (np.abs(g.an - 0.5) < 0.012), 0.3)
+    _scale(albedo, g, g.back & ~g.rect(0.0, 1.0, 0.0, 0.4), 0.75)
+
+
+def _m_tyre(g, albedo):
+    _put(
+        albedo,
+        g,
+        g.side & ((g.an - 0.5) ** 2 + (g.bn - 0.5) ** 2 < 0.09),
+        np.array([0.45, 0.45, 0.47]),
+    )
+
+
+def _m_bike_wheel(g, albedo):
+    rr = (g.an - 0.5) ** 2 + (g.bn - 0.5) ** 2
+    _put(albedo, g, g.side & (rr > 0.13) & (rr < 0.2), np.array([0.45, 0.45, 0.47]))
+
+
+def _m_bike(g, albedo):
+    _put(albedo, g, g.front, np.array([0.95, 0.95, 0.9]))
+    _put(albedo, g, g.back, np.array([0.8, 0.05, 0.05]))
+    lamp = g.front
+    return lamp, np.array([0.15, 0.15, 0.12], np.float32)
+
+
+def _m_torso(g, albedo):
+    _scale(albedo, g, g.front, 1.25)
+    pack = g.back & g.rect(0.15, 0.85, 0.08, 0.75) & (np.mod(g.seed, 2.0) < 1.0)
+    _put(albedo, g, pack, np.array([0.08, 0.08, 0.1]))
+    _put(albedo, g, g.side & (g.bn > 0.55), np.array([0.8, 0.62, 0.5]))  # hands / forearms
+
+
+def _m_legs(g, albedo):
+    _put(albedo, g, g.bn > 0.9, np.array([0.05, 0.05, 0.05]))
+
+
+def _m_head(g, albedo):
+    skin = np.array([0.85, 0.64, 0.52])
+    _put(albedo, g, g.front & (g.bn > 0.28), skin)
+    eyes = g.front & (g.rect(0.2, 0.4, 0.4, 0.5) | g.rect(0.6, 0.8, 0.4, 0.5))
+    _put(albedo, g, eyes, np.array([0.1, 0.08, 0.08]))
+    _put(albedo, g, g.side & (g.bn > 0.35) & (g.an > 0.55), skin)
+
+
+def _m_building(g, albedo):
+    # Windows on the facades (metres on the face; 3 m floors, 2.6 m bays), box-filtered.
+    am = g.a + g.ha
+    bm = g.hb - g.b  # height above the face's bottom edge
+    walls = ~g.top
+    win = _pulse(am, 2.6, 0.7, 1.9, g.fp) * _pulse(bm, 3.0, 1.0, 2.3, g.fp) * (bm > 2.5) * walls
+    wcol = _GLASS[None, :] * (1.2 + 0.6 * np.cos(g.seed * 1.7))[:, None]
+    sel = g.sel
+    albedo[sel] = albedo[sel] * (1.0 - win[:, None]) + wcol * win[:, None]
+    _put(albedo, g, g.top, np.array([0.3, 0.3, 0.32]))
+
+
+def _m_wall(g, albedo):
+    albedo[g.sel] *= (1.0 + 0.12 * g.noise)[:, None]
+
+
+def _m_foliage(g, albedo):
+    albedo[g.sel] *= _uclip(1.0 + 0.45 * g.noise, 0.3, 2.0)[:, None]
+
+
+def _m_sign(g, albedo):
+    _put(albedo, g, ~(g.front | g.back), np.array([0.4, 0.4, 0.42]))
+
+
+_MATERIAL_FNS = {
+    sc.MAT_PAINT: _m_paint,
+    sc.MAT_CABIN: _m_cabin,
+    sc.MAT_TYRE: _m_tyre,
+    sc.MAT_VAN_UPPER: _m_van_upper,
+    sc.MAT_LEGS: _m_legs,
+    sc.MAT_TORSO: _m_torso,
+    sc.MAT_HEAD: _m_head,
+    sc.MAT_BIKE: _m_bike,
+    sc.MAT_BIKE_WHEEL: _m_bike_wheel,
+    sc.MAT_BUILDING: _m_building,
+    sc.MAT_WALL: _m_wall,
+    sc.MAT_FOLIAGE: _m_foliage,
+    sc.MAT_SIGN: _m_sign,
+}

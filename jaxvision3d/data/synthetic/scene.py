@@ -1,0 +1,808 @@
+"""The procedural driving world: road users, roadside structures, lighting and ego motion.
+
+Every entity is placed in road coordinates ``(s, d)`` (see :mod:`.road`) and converted to the
+world frame (KITTI camera axes: x right, y down, z forward, metres; ground plane
+``y = mount_height``). The world frame is the left camera at time 0, so object frames are rendered
+from the identity pose and the poses of a sequence start at the identity.
+
+Objects (the labelled classes ``Car``, ``Van``, ``Pedestrian``, ``Cyclist``) are compounds of
+axis-aligned boxes in their object frame (KITTI's: x' along the length, pointing to the front,
+y' down with the ground at ``y' = 0``, z' along the width); their label box
+``[x, y, z, h, w, l, ry]`` is the tight bounding box of the parts. Sizes are drawn around KITTI's
+class statistics. They move along the road with constant speed (per lane, so they never collide)
+or stand still (parked cars, cars in parking lots with any yaw, standing pedestrians).
+
+Structures (buildings, walls, poles with signs, trees, far skyline) are static oriented boxes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from jaxvision3d.data.synthetic.road import Road, generate_road
+from jaxvision3d.errors import Jaxvision3dError
+
+__all__ = [
+    "CLASSES",
+    "CLASS_DIMS",
+    "EgoPath",
+    "Lighting",
+    "Primitives",
+    "Scene",
+    "generate_scene",
+    "object_parts",
+    "rot_y",
+    "sample_lighting",
+]
+
+CLASSES = ("Car", "Van", "Pedestrian", "Cyclist")
+
+#: Per class ``(mean, std, min, max)`` of ``(h, w, l)`` in metres (KITTI training statistics).
+CLASS_DIMS = {
+    "Car": ((1.53, 1.63, 3.88), (0.14, 0.10, 0.43), (1.3, 1.4, 3.2), (1.9, 1.95, 5.0)),
+    "Van": ((2.2, 1.9, 5.1), (0.30, 0.15, 0.60), (1.8, 1.7, 4.2), (2.7, 2.2, 6.3)),
+    "Pedestrian": ((1.76, 0.66, 0.84), (0.11, 0.14, 0.23), (1.45, 0.45, 0.45), (2.0, 0.9, 1.2)),
+    "Cyclist": ((1.74, 0.6, 1.76), (0.09, 0.12, 0.18), (1.5, 0.5, 1.45), (1.95, 0.85, 2.0)),
+}
+
+# Materials (see render.py for their appearance).
+MAT_PAINT, MAT_CABIN, MAT_TYRE, MAT_VAN_UPPER = 0, 1, 2, 3
+MAT_LEGS, MAT_TORSO, MAT_HEAD, MAT_BIKE, MAT_BIKE_WHEEL = 4, 5, 6, 7, 8
+MAT_BUILDING, MAT_WALL, MAT_POLE, MAT_SIGN, MAT_TRUNK, MAT_FOLIAGE = 9, 10, 11, 12, 13, 14
+NUM_MATERIALS = 15
+
+_PAINTS = np.array(
+    [
+        [0.92, 0.92, 0.92],
+        [0.70, 0.71, 0.73],
+        [0.08, 0.08, 0.09],
+        [0.30, 0.31, 0.33],
+        [0.62, 0.06, 0.05],
+        [0.10, 0.18, 0.45],
+        [0.05, 0.09, 0.22],
+        [0.12, 0.32, 0.16],
+        [0.80, 0.65, 0.15],
+        [0.45, 0.30, 0.20],
+        [0.85, 0.85, 0.80],
+    ]
+)
+_CLOTHES = np.array(
+    [
+        [0.10, 0.10, 0.12],
+        [0.15, 0.17, 0.35],
+        [0.55, 0.10, 0.10],
+        [0.75, 0.75, 0.72],
+        [0.25, 0.35, 0.20],
+        [0.40, 0.32, 0.25],
+        [0.60, 0.55, 0.20],
+        [0.20, 0.40, 0.60],
+    ]
+)
+_WALLS = np.array(
+    [
+        [0.75, 0.70, 0.62],
+        [0.60, 0.55, 0.50],
+        [0.80, 0.78, 0.75],
+        [0.55, 0.35, 0.28],
+        [0.45, 0.45, 0.47],
+        [0.85, 0.80, 0.65],
+        [0.65, 0.60, 0.70],
+    ]
+)
+
+
+def rot_y(angle) -> np.ndarray:
+    """``R_y(angle)`` ``(..., 3, 3)``: ``[[c, 0, s], [0, 1, 0], [-s, 0, c]]`` (KITTI's yaw)."""
+    c, s = np.cos(angle), np.sin(angle)
+    z, o = np.zeros_like(c), np.ones_like(c)
+    return np.stack(
+        [np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2
+    )
+
+
+# =====================================================================================
+# Lighting
+# =====================================================================================
+@dataclasses.dataclass(frozen=True)
+class Lighting:
+    """Sun, sky and atmosphere of a frame or sequence (world frame, linear RGB in [0, 1]).
+
+    Attributes:
+      sun: ``(3,)`` unit vector towards the sun (``sun[1] < 0``: above the horizon).
+      sun_color, ambient: ``(3,)`` irradiance of the sun and of the sky dome.
+      sky_zenith, sky_horizon: ``(3,)`` sky colours; the horizon colour is also the fog colour.
+      fog_distance: metres over which the fog reaches ``1 - 1/e``.
+      exposure: scale applied before quantisation.
+      shadows: whether objects and structures cast sun shadows on the ground.
+    """
+
+    sun: np.ndarray
+    sun_color: np.ndarray
+    ambient: np.ndarray
+    sky_zenith: np.ndarray
+    sky_horizon: np.ndarray
+    fog_distance: float
+    exposure: float
+    shadows: bool = True
+
+
+def sample_lighting(rng: np.random.Generator, *, shadows: bool = True) -> Lighting:
+    """Random daylight: sun elevation 15-70 degrees, any azimuth, clear to overcast."""
+    elev = np.deg2rad(rng.uniform(15.0, 70.0))
+    azim = rng.uniform(-np.pi, np.pi)
+    sun = np.array([np.cos(elev) * np.sin(azim), -np.sin(elev), np.cos(elev) * np.cos(azim)])
+    overcast = rng.uniform(0.0, 1.0) ** 2
+    warm = rng.uniform(-0.05, 0.08)
+    sun_color = (1.0 - 0.75 * overcast) * np.array([1.0 + warm, 0.97, 0.92 - warm]) * 0.85
+    ambient = (0.35 + 0.3 * overcast) * np.array([0.85, 0.92, 1.05]) * rng.uniform(0.85, 1.1)
+    sky_zenith = (1 - overcast) * np.array([0.30, 0.50, 0.85]) + overcast * np.array(
+        [0.7, 0.72, 0.75]
+    )
+    sky_horizon = (1 - overcast) * np.array([0.75, 0.82, 0.92]) + overcast * np.array(
+        [0.82, 0.83, 0.84]
+    )
+    return Lighting(
+        sun=sun,
+        sun_color=sun_color,
+        ambient=ambient,
+        sky_zenith=sky_zenith,
+        sky_horizon=sky_horizon,
+        fog_distance=float(rng.uniform(400.0, 1500.0)),
+        exposure=float(rng.uniform(0.85, 1.15)),
+        shadows=shadows,
+    )
+
+
+# =====================================================================================
+# Objects
+# =====================================================================================
+def sample_dims(rng: np.random.Generator, cls: str) -> np.ndarray:
+    """``(h, w, l)`` in metres: Gaussian around the class mean, clipped to the class range."""
+    mean, std, lo, hi = _DIMS_ARRAYS[cls]
+    return np.clip(mean + std * np.clip(rng.standard_normal(3), -2.5, 2.5), lo, hi)
+
+
+_DIMS_ARRAYS = {k: tuple(np.asarray(a, np.float64) for a in v) for k, v in CLASS_DIMS.items()}
+
+
+def _box(x0, x1, y0, y1, z0, z1):
+    """Centre and half extents of the box ``[x0, x1] x [y0, y1] x [z0, z1]``."""
+    return (
+        np.array([(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2]),
+        np.array([(x1 - x0) / 2, (y1 - y0) / 2, (z1 - z0) / 2]),
+    )
+
+
+def object_parts(cls: str, dims, rng: np.random.Generator) -> list[tuple]:
+    """The boxes an object is built of, in its object frame.
+
+    Args:
+      cls: one of :data:`CLASSES`.
+      dims: ``(h, w, l)`` metres.
+      rng: for colours.
+
+    Returns:
+      A list of ``(centre (3,), half_extents (3,), material, colour (3,))``; their union's
+      bounding box is exactly ``x' in [-l/2, l/2]``, ``y' in [-h, 0]``, ``z' in [-w/2, w/2]``.
+    """
+    h, w, l = (float(v) for v in dims)
+    parts = []
+
+    def add(box, material, colour):
+        parts.append((box[0], box[1], material, np.asarray(colour, np.float64)))
+
+    if cls in ("Car", "Van"):
+        paint = np.clip(_PAINTS[rng.integers(len(_PAINTS))] * rng.uniform(0.9, 1.08), 0, 1)
+        van = cls == "Van"
+        r = 0.34 * h / 2.2 if van else 0.2 * h
+        axle = l / 2 - (0.18 if van else 0.21) * l
+        zw = w / 2 - 0.02
+        for sx in (-1.0, 1.0):  # one box per axle: both wheels (seen below the body)
+            add(
+                _box(sx * axle - 0.95 * r, sx * axle + 0.95 * r, -2 * r, 0.0, -zw, zw),
+                MAT_TYRE,
+                [0.05, 0.05, 0.05],
+            )
+        clearance = min(0.3, 0.8 * 2 * r)
+        if van:
+            split = 0.45 * h
+            add(_box(-l / 2, l / 2, -split, -clearance, -w / 2, w / 2), MAT_PAINT, paint)
+            add(
+                _box(-l / 2, l / 2 - 0.12 * l, -h, -split, -w / 2 + 0.03, w / 2 - 0.03),
+                MAT_VAN_UPPER,
+                paint,
+            )
+        else:
+            split = 0.58 * h
+            rear = -rng.uniform(0.33, 0.44) * l
+            front = rng.uniform(0.12, 0.2) * l
+            add(_box(-l / 2, l / 2, -split, -clearance, -w / 2, w / 2), MAT_PAINT, paint)
+            add(_box(rear, front, -h, -split, -w / 2 + 0.07, w / 2 - 0.07), MAT_CABIN, paint)
+    elif cls == "Pedestrian":
+        trousers = _CLOTHES[rng.integers(len(_CLOTHES))]
+        shirt = _CLOTHES[rng.integers(len(_CLOTHES))] * rng.uniform(0.8, 1.2)
+        hair = np.array([0.08, 0.06, 0.05]) * rng.uniform(0.6, 3.0)
+        add(_box(-l / 2, l / 2, -0.48 * h, 0.0, -0.3 * w, 0.3 * w), MAT_LEGS, trousers)
+        t = min(0.15, l / 2)
+        add(_box(-t, t, -0.86 * h, -0.48 * h, -w / 2, w / 2), MAT_TORSO, np.clip(shirt, 0, 1))
+        add(_box(-0.1, 0.1, -h, -h + 0.22, -0.09, 0.09), MAT_HEAD, np.clip(hair, 0, 1))
+    elif cls == "Cyclist":
+        bike = _PAINTS[rng.integers(len(_PAINTS))]
+        shirt = _CLOTHES[rng.integers(len(_CLOTHES))]
+        trousers = _CLOTHES[rng.integers(len(_CLOTHES))]
+        hair = np.array([0.08, 0.06, 0.05]) * rng.uniform(0.6, 3.0)
+        r = 0.33
+        s = h / 1.74
+        for sx in (-1.0, 1.0):
+            xc = sx * (l / 2 - r)
+            add(_box(xc - r, xc + r, -2 * r, 0.0, -0.03, 0.03), MAT_BIKE_WHEEL, [0.04, 0.04, 0.04])
+        xa = l / 2 - r
+        add(_box(-xa, xa, -0.95 * s, -0.4 * s, -0.04, 0.04), MAT_BIKE, bike)
+        add(_box(-0.25, 0.15, -0.95 * s, -0.35 * s, -0.15, 0.15), MAT_LEGS, trousers)
+        add(_box(-0.3, 0.08, -0.86 * h, -0.55 * h, -w / 2, w / 2), MAT_TORSO, shirt)
+        add(_box(-0.06, 0.16, -h, -h + 0.21, -0.09, 0.09), MAT_HEAD, np.clip(hair, 0, 1))
+    else:
+        raise Jaxvision3dError(f"unknown class {cls!r}; expected one of {CLASSES}")
+    return parts
+
+
+# =====================================================================================
+# Ego motion
+# =====================================================================================
+@dataclasses.dataclass(frozen=True)
+class EgoPath:
+    """The ego car's motion along its lane (road coordinates), smooth in position and heading.
+
+    ``s(t) = s0 + v0 t - a T / (2 pi) (cos(2 pi t / T) - 1)`` (speed ``v0 + a sin(2 pi t / T)``),
+    ``d(s) = d0 + A sin(2 pi s / L + phase)`` (a gentle weave inside the lane); the heading is the
+    road's plus ``atan(dd/ds)``.
+    """
+
+    s0: float
+    d0: float
+    v0: float
+    accel_amp: float
+    accel_period: float
+    weave_amp: float
+    weave_length: float
+    weave_phase: float
+
+    @property
+    def v_min(self) -> float:
+        return self.v0 - self.accel_amp
+
+    @property
+    def v_max(self) -> float:
+        return self.v0 + self.accel_amp
+
+    def s(self, t) -> np.ndarray:
+        t = np.asarray(t, np.float64)
+        w = 2 * np.pi / self.accel_period
+        return self.s0 + self.v0 * t - self.accel_amp / w * (np.cos(w * t) - 1.0)
+
+    def pose(self, road: Road, t) -> np.ndarray:
+        """``(..., 4, 4)`` ``T_world_cam`` of the left camera at times ``t`` (seconds)."""
+        s = self.s(t)
+        k = 2 * np.pi / self.weave_length
+        d = self.d0 + self.weave_amp * np.sin(k * s + self.weave_phase)
+        slope = self.weave_amp * k * np.cos(k * s + self.weave_phase)
+        x, z = road.point(s, d)
+        yaw = road.heading(s) + np.arctan(slope)
+        T = np.zeros(np.shape(s) + (4, 4))
+        T[..., :3, :3] = rot_y(yaw)
+        T[..., 0, 3] = x
+        T[..., 2, 3] = z
+        T[..., 3, 3] = 1.0
+        return T
+
+
+# =====================================================================================
+# Scene
+# =====================================================================================
+@dataclasses.dataclass
+class Primitives:
+    """Oriented boxes in some frame (world or camera).
+
+    Attributes:
+      center: ``(P, 3)`` box centres, metres. half: ``(P, 3)`` half extents along the box's own
+      axes. yaw: ``(P,)`` rotation about y (``R_y(yaw)`` maps box axes to the frame).
+      material: ``(P,)`` int. colour: ``(P, 3)`` base albedo. seed: ``(P,)`` texture offsets.
+      owner: ``(P,)`` index of the labelled object a part belongs to, ``-1`` for structures.
+    """
+
+    center: np.ndarray
+    half: np.ndarray
+    yaw: np.ndarray
+    material: np.ndarray
+    colour: np.ndarray
+    seed: np.ndarray
+    owner: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.owner.shape[0])
+
+    def select(self, idx) -> Primitives:
+        return Primitives(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
+
+    @staticmethod
+    def concatenate(items: list[Primitives]) -> Primitives:
+        return Primitives(
+            **{
+                f.name: np.concatenate([getattr(p, f.name) for p in items])
+                for f in dataclasses.fields(Primitives)
+            }
+        )
+
+
+@dataclasses.dataclass
+class Scene:
+    """A generated world.
+
+    Attributes:
+      road: the road (world frame = left camera at time 0).
+      mount_height: camera height above the ground, metres (the ground is ``y = mount_height``).
+      lighting: sun and sky.
+      obj_class: ``(O,)`` int index into :data:`CLASSES`.
+      obj_dims: ``(O, 3)`` ``(h, w, l)`` metres.
+      obj_s, obj_d, obj_v, obj_yaw: ``(O,)`` road position at time 0, speed along +s (m/s, 0 for
+        parked objects) and yaw relative to the road direction (0: heading along +s).
+      parts: object parts in object frames (``owner`` indexes the objects).
+      structures: static structures in the world frame.
+      ego: the ego path (None for single frames: the camera stays at the identity).
+      seed: seed of the texture tiles (one per data set, shared by its scenes).
+      asphalt_tone: grey level of the road surface.
+    """
+
+    road: Road
+    mount_height: float
+    lighting: Lighting
+    obj_class: np.ndarray
+    obj_dims: np.ndarray
+    obj_s: np.ndarray
+    obj_d: np.ndarray
+    obj_v: np.ndarray
+    obj_yaw: np.ndarray
+    parts: Primitives
+    structures: Primitives
+    ego: EgoPath | None = None
+    seed: int = 0
+    asphalt_tone: float = 0.25
+
+    @property
+    def num_objects(self) -> int:
+        return int(self.obj_class.shape[0])
+
+    def class_names(self) -> np.ndarray:
+        return np.asarray(CLASSES)[self.obj_class] if self.num_objects else np.zeros(0, str)
+
+    def object_poses(self, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Bottom centres ``(O, 3)`` (world, metres) and yaws ``ry`` ``(O,)`` at time ``t``."""
+        s = self.obj_s + self.obj_v * t
+        x, z = self.road.point(s, self.obj_d)
+        y = np.full_like(x, self.mount_height)
+        ry = self.road.ry(s) + self.obj_yaw
+        return np.stack([x, y, z], -1), ry
+
+    def object_boxes(self, t: float = 0.0) -> np.ndarray:
+        """``(O, 7)`` KITTI boxes ``[x, y, z, h, w, l, ry]`` in the world frame at time ``t``."""
+        loc, ry = self.object_poses(t)
+        return np.concatenate([loc, self.obj_dims, ry[:, None]], axis=1)
+
+    def ego_pose(self, t: float = 0.0) -> np.ndarray:
+        """``(4, 4)`` ``T_world_cam`` of the left camera (identity without an ego path)."""
+        if self.ego is None:
+            return np.eye(4)
+        return self.ego.pose(self.road, t)
+
+    def primitives(self, t: float = 0.0) -> Primitives:
+        """All boxes of the world at time ``t``, in the world frame."""
+        loc, ry = self.object_poses(t)
+        p = self.parts
+        if len(p):
+            owner_ry = ry[p.owner]
+            R = rot_y(owner_ry)
+            center = loc[p.owner] + np.einsum("pij,pj->pi", R, p.center)
+            moved = Primitives(center, p.half, owner_ry, p.material, p.colour, p.seed, p.owner)
+        else:
+            moved = p
+        return Primitives.concatenate([moved, self.structures])
+
+
+class _Builder:
+    """Collects objects and structures in road coordinates while a scene is generated."""
+
+    def __init__(self, rng: np.random.Generator, road: Road):
+        self.rng = rng
+        self.road = road
+        self.objects: list[tuple] = []  # (cls, dims, s, d, v, yaw)
+        self.parts: list[tuple] = []  # (owner, centre, half, material, colour)
+        self.structs: list[tuple] = []  # (s, d, y_centre, half, yaw_offset, material, colour)
+
+    def add_object(self, cls: str, dims, s: float, d: float, v: float, yaw: float) -> None:
+        owner = len(self.objects)
+        self.objects.append((CLASSES.index(cls), np.asarray(dims), s, d, v, yaw))
+        for centre, half, material, colour in object_parts(cls, dims, self.rng):
+            self.parts.append((owner, centre, half, material, colour))
+
+    def add_structure(self, s, d, bottom, top, length, depth, material, colour, yaw=0.0) -> None:
+        """A box standing on the ground (``bottom``/``top`` heights above it), centre at (s, d)."""
+        half = np.array([length / 2, (top - bottom) / 2, depth / 2])
+        self.structs.append((s, d, -(bottom + top) / 2, half, yaw, material, np.asarray(colour)))
+
+
+def _sagitta(road: Road, s0: float, s1: float) -> float:
+    """Deviation (m) of a chord over ``[s0, s1]`` from the road: ``L^2 kappa / 8``."""
+    ss = np.linspace(s0, s1, 9)
+    psi = road.heading(ss)
+    kappa = np.max(np.abs(np.diff(psi))) / max(ss[1] - ss[0], 1e-6)
+    return (s1 - s0) ** 2 * kappa / 8.0
+
+
+def _sat_overlap(a, b, margin: float) -> bool:
+    """Whether two rectangles ``(cs, cd, half_len, half_wid, angle)`` overlap (separating axes)."""
+    reach = np.hypot(a[2], a[3]) + np.hypot(b[2], b[3]) + margin
+    if (a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 > reach * reach:
+        return False
+    axes = []
+    for _, _, _, _, ang in (a, b):
+        axes += [np.array([np.cos(ang), np.sin(ang)]), np.array([-np.sin(ang), np.cos(ang)])]
+    ca, cb = np.array(a[:2]), np.array(b[:2])
+    for ax in axes:
+        ra = sum(abs(h * np.dot(ax, u)) for h, u in _rect_axes(a))
+        rb = sum(abs(h * np.dot(ax, u)) for h, u in _rect_axes(b))
+        if abs(np.dot(cb - ca, ax)) > ra + rb + margin:
+            return False
+    return True
+
+
+def _rect_axes(r):
+    _, _, hl, hw, ang = r
+    return [(hl, np.array([np.cos(ang), np.sin(ang)])), (hw, np.array([-np.sin(ang), np.cos(ang)]))]
+
+
+def generate_scene(
+    rng: np.random.Generator,
+    *,
+    mount_height: float = 1.65,
+    s_range: tuple[float, float] = (-80.0, 260.0),
+    ego_speed: tuple[float, float] | None = None,
+    duration: float = 0.0,
+    traffic_density: float = 1.0,
+    parked_density: float = 1.0,
+    pedestrian_density: float = 1.0,
+    cyclist_density: float = 1.0,
+    shadows: bool = True,
+    seed: int = 0,
+) -> Scene:
+    """Generates a world around the ego car.
+
+    Args:
+      rng: numpy Generator; the scene is a deterministic function of its state.
+      mount_height: camera height above the ground, metres.
+      s_range: road range around the ego at time 0 (``s = 0``), metres. For sequences it is
+        extended by the distance the ego covers in ``duration``.
+      ego_speed: ``(v_min, v_max)`` m/s of a moving ego (a sequence), or None for a single frame
+        (the camera stands at the identity pose).
+      duration: seconds the scene must stay populated for (a sequence's length).
+      traffic_density, parked_density, pedestrian_density, cyclist_density: multipliers of the
+        default numbers of moving cars per lane, parked cars, pedestrians and cyclists.
+      shadows: whether objects cast sun shadows on the ground.
+      seed: seed of the texture tiles (give all scenes of a data set the same one; the tiles
+        are cached per seed).
+
+    Returns:
+      The scene; its world frame is the ego's left camera at time 0.
+    """
+    for name, value in (
+        ("traffic_density", traffic_density),
+        ("parked_density", parked_density),
+        ("pedestrian_density", pedestrian_density),
+        ("cyclist_density", cyclist_density),
+        ("duration", duration),
+    ):
+        if not (np.isfinite(value) and value >= 0):
+            raise Jaxvision3dError(f"{name} must be finite and >= 0, got {value}")
+    if ego_speed is None:
+        ego_v = (0.0, 0.0)
+        ego_v0, ego_amp = 0.0, 0.0
+    else:
+        lo, hi = ego_speed
+        if not (0 <= lo <= hi):
+            raise Jaxvision3dError(
+                f"ego_speed must be (v_min, v_max) with 0 <= v_min <= v_max, got {ego_speed}"
+            )
+        ego_v0 = rng.uniform(lo, hi)
+        ego_amp = min(ego_v0 - lo, hi - ego_v0, 2.0) * rng.uniform(0.0, 1.0)
+        ego_v = (ego_v0 - ego_amp, ego_v0 + ego_amp)
+    travel = ego_v[1] * duration
+    v_traffic = 15.0
+    s_lo = s_range[0] - v_traffic * duration
+    s_hi = s_range[1] + travel + v_traffic * duration
+    road = generate_road(rng, s_min=s_lo - 60.0, s_max=s_hi + 60.0)
+    b = _Builder(rng, road)
+    lw = road.lane_width
+
+    # --- ego --------------------------------------------------------------------------
+    ego_lane = int(rng.integers(road.lanes))
+    ego_d0 = (ego_lane + 0.5) * lw + rng.uniform(-0.25, 0.25)
+    if ego_speed is None:
+        ego = EgoPath(0.0, ego_d0, 0.0, 0.0, 10.0, 0.0, 80.0, 0.0)
+    else:
+        ego = EgoPath(
+            0.0,
+            ego_d0,
+            ego_v0,
+            ego_amp,
+            float(rng.uniform(8.0, 20.0)),
+            float(rng.uniform(0.0, 0.25)),
+            float(rng.uniform(60.0, 120.0)),
+            float(rng.uniform(0, 2 * np.pi)),
+        )
+    ego_yaw_noise = 0.0 if ego_speed is not None else float(rng.normal(0.0, 0.03))
+
+    def car_class():
+        return "Van" if rng.random() < 0.15 else "Car"
+
+    # --- moving traffic, one speed per lane (no collisions) ---------------------------
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        for lane in range(road.lanes):
+            d = sign * (lane + 0.5) * lw
+            speed = rng.uniform(6.0, 14.0)
+            spacing = 28.0 / max(traffic_density, 1e-6)
+            if traffic_density <= 0:
+                continue
+            is_ego_lane = side == 0 and lane == ego_lane
+            if is_ego_lane:
+                ahead_v = ego_v[1] + rng.uniform(0.5, 3.0)
+                behind_v = max(0.0, ego_v[0] - rng.uniform(0.5, 3.0))
+                if ego_speed is None:
+                    ahead_v = behind_v = 0.0
+            pos = s_lo + rng.uniform(0, spacing)
+            while pos < s_hi:
+                cls = car_class()
+                dims = sample_dims(rng, cls)
+                v = sign * speed
+                if is_ego_lane:
+                    front, back = pos + dims[2] / 2, pos - dims[2] / 2
+                    if back < 6.0 and front > -8.0:  # the ego car and its safety gap
+                        pos += dims[2] + rng.uniform(2.0, 10.0)
+                        continue
+                    v = ahead_v if pos > 0 else behind_v
+                yaw = 0.0 if sign > 0 else np.pi
+                b.add_object(cls, dims, pos, d + rng.normal(0, 0.12), v, yaw + rng.normal(0, 0.02))
+                pos += dims[2] + 3.0 + rng.exponential(spacing)
+
+    # --- per side: bike lane, parking, sidewalk, verge ---------------------------------
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        rs = road.sides[side]
+        if rs.bike > 0 and cyclist_density > 0:
+            speed = rng.uniform(3.0, 6.5)
+            pos = s_lo + rng.uniform(0, 40)
+            while pos < s_hi:
+                dims = sample_dims(rng, "Cyclist")
+                v = speed * (1 if sign > 0 else -1)
+                b.add_object(
+                    "Cyclist",
+                    dims,
+                    pos,
+                    sign * road.bike_centre(side),
+                    v,
+                    (0.0 if sign > 0 else np.pi) + rng.normal(0, 0.03),
+                )
+                pos += dims[2] + 4.0 + rng.exponential(70.0 / cyclist_density)
+        if rs.parking > 0 and parked_density > 0:
+            pos = s_lo + rng.uniform(0, 10)
+            while pos < s_hi:
+                if rng.random() < 0.25:  # an empty stretch
+                    pos += rng.uniform(5.0, 40.0)
+                    continue
+                cls = car_class()
+                dims = sample_dims(rng, cls)
+                flip = rng.random() < 0.15
+                yaw = (0.0 if sign > 0 else np.pi) + (np.pi if flip else 0.0) + rng.normal(0, 0.04)
+                b.add_object(
+                    cls,
+                    dims,
+                    pos + dims[2] / 2,
+                    sign * (road.parking_centre(side) + rng.normal(0, 0.08)),
+                    0.0,
+                    yaw,
+                )
+                pos += dims[2] + rng.uniform(0.6, 3.0) + rng.exponential(4.0 / parked_density)
+        # Pedestrians (and cyclists where there is no bike lane) in two strips of the sidewalk.
+        if pedestrian_density > 0:
+            start, width = road.sidewalk_start(side), rs.sidewalk
+            for frac in (max(0.5, 0.3 * width) / width, 0.72):
+                d = sign * (start + frac * width)
+                v = rng.uniform(0.6, 1.6) * rng.choice([-1.0, 1.0])
+                if rng.random() < 0.25:
+                    v = 0.0
+                riders = rs.bike == 0 and rng.random() < 0.3 * cyclist_density
+                if riders:
+                    v = np.sign(v or 1.0) * rng.uniform(2.5, 4.5)
+                pos = s_lo + rng.uniform(0, 10)
+                while pos < s_hi:
+                    cls = "Cyclist" if riders else "Pedestrian"
+                    dims = sample_dims(rng, cls)
+                    if v == 0:
+                        yaw = rng.uniform(-np.pi, np.pi)
+                    else:
+                        yaw = (0.0 if v > 0 else np.pi) + rng.normal(0, 0.08)
+                    b.add_object(cls, dims, pos, d + rng.normal(0, 0.05), v, yaw)
+                    gap = (120.0 if riders else 55.0) / pedestrian_density
+                    pos += max(dims[2], 0.8) + 0.8 + rng.exponential(gap)
+        _populate_verge(b, side, sign, s_lo, s_hi, parked_density)
+        # Poles with signs on the kerb.
+        pos = s_lo + rng.uniform(0, 30)
+        while pos < s_hi:
+            height = rng.uniform(3.5, 8.0)
+            d = sign * (road.kerb_start(side) + 0.125)
+            b.add_structure(pos, d, 0.0, height, 0.15, 0.15, MAT_POLE, [0.45, 0.46, 0.48])
+            if rng.random() < 0.6:
+                top = max(height - rng.uniform(0.2, 1.0), 3.4)
+                col = [[0.8, 0.1, 0.1], [0.1, 0.25, 0.7], [0.9, 0.9, 0.9], [0.9, 0.75, 0.1]][
+                    rng.integers(4)
+                ]
+                b.add_structure(
+                    pos + 0.1, d - sign * 0.12, top - 0.6, top, 0.05, 0.6, MAT_SIGN, col
+                )
+            pos += rng.uniform(18.0, 45.0)
+
+    # --- far skyline -------------------------------------------------------------------
+    for sign in (1.0, -1.0):
+        pos = s_lo + rng.uniform(0, 60)
+        while pos < s_hi + 150:
+            length = rng.uniform(20, 60)
+            depth = rng.uniform(15, 40)
+            d = sign * (rng.uniform(60.0, 130.0) + depth / 2)
+            col = _WALLS[rng.integers(len(_WALLS))] * rng.uniform(0.7, 1.0)
+            b.add_structure(pos, d, 0.0, rng.uniform(10, 45), length, depth, MAT_BUILDING, col)
+            pos += length + rng.uniform(10.0, 80.0)
+
+    # --- to arrays, in the ego frame at t = 0 ------------------------------------------
+    pose0 = ego.pose(road, 0.0)
+    yaw0 = float(np.arctan2(pose0[0, 2], pose0[0, 0])) + ego_yaw_noise
+    world_road = road.transformed(yaw0, float(pose0[0, 3]), float(pose0[2, 3]))
+    if ego_speed is None:
+        ego_out = None
+    else:
+        ego_out = ego
+    objs = b.objects
+    n = len(objs)
+    obj_class = np.array([o[0] for o in objs], np.int64).reshape(n)
+    obj_dims = np.array([o[1] for o in objs], np.float64).reshape(n, 3)
+    obj_s = np.array([o[2] for o in objs], np.float64).reshape(n)
+    obj_d = np.array([o[3] for o in objs], np.float64).reshape(n)
+    obj_v = np.array([o[4] for o in objs], np.float64).reshape(n)
+    obj_yaw = np.array([o[5] for o in objs], np.float64).reshape(n)
+    q = len(b.parts)
+    parts = Primitives(
+        center=np.array([p[1] for p in b.parts], np.float64).reshape(q, 3),
+        half=np.array([p[2] for p in b.parts], np.float64).reshape(q, 3),
+        yaw=np.zeros(q),
+        material=np.array([p[3] for p in b.parts], np.int64).reshape(q),
+        colour=np.array([p[4] for p in b.parts], np.float64).reshape(q, 3),
+        seed=rng.uniform(0, 1000, q),
+        owner=np.array([p[0] for p in b.parts], np.int64).reshape(q),
+    )
+    m = len(b.structs)
+    st_s = np.array([st[0] for st in b.structs], np.float64).reshape(m)
+    st_d = np.array([st[1] for st in b.structs], np.float64).reshape(m)
+    sx, sz = world_road.point(st_s, st_d)
+    st_y = mount_height + np.array([st[2] for st in b.structs], np.float64).reshape(m)
+    structures = Primitives(
+        center=np.stack([sx, st_y, sz], -1),
+        half=np.array([st[3] for st in b.structs], np.float64).reshape(m, 3),
+        yaw=world_road.ry(st_s) + np.array([st[4] for st in b.structs], np.float64).reshape(m),
+        material=np.array([st[5] for st in b.structs], np.int64).reshape(m),
+        colour=np.array([st[6] for st in b.structs], np.float64).reshape(m, 3),
+        seed=rng.uniform(0, 1000, m),
+        owner=np.full(m, -1, np.int64),
+    )
+    return Scene(
+        road=world_road,
+        mount_height=float(mount_height),
+        lighting=sample_lighting(rng, shadows=shadows),
+        obj_class=obj_class,
+        obj_dims=obj_dims,
+        obj_s=obj_s,
+        obj_d=obj_d,
+        obj_v=obj_v,
+        obj_yaw=obj_yaw,
+        parts=parts,
+        structures=structures,
+        ego=ego_out,
+        seed=int(seed),
+        asphalt_tone=float(rng.uniform(0.2, 0.3)),
+    )
+
+
+def _populate_verge(b: _Builder, side: int, sign: float, s_lo: float, s_hi: float, density: float):
+    """Buildings, parking lots, walls and trees along one side of the road."""
+    rng, road = b.rng, b.road
+    edge = road.verge_start(side)
+    pos = s_lo + rng.uniform(0, 10)
+    while pos < s_hi:
+        kind = rng.choice(
+            ["building", "lot", "wall", "trees", "empty"], p=[0.45, 0.15, 0.15, 0.15, 0.1]
+        )
+        if kind == "building":
+            length = rng.uniform(8.0, 35.0)
+            depth = rng.uniform(8.0, 16.0)
+            setback = rng.uniform(0.5, 4.0) + _sagitta(road, pos, pos + length) + 0.3
+            col = _WALLS[rng.integers(len(_WALLS))] * rng.uniform(0.8, 1.1)
+            b.add_structure(
+                pos + length / 2,
+                sign * (edge + setback + depth / 2),
+                0.0,
+                rng.uniform(4.0, 22.0),
+                length,
+                depth,
+                MAT_BUILDING,
+                np.clip(col, 0, 1),
+            )
+            if rng.random() < 0.4:  # a second row behind
+                d2 = edge + setback + depth + rng.uniform(5, 20)
+                b.add_structure(
+                    pos + length / 2 + rng.uniform(-5, 5),
+                    sign * (d2 + 6.0),
+                    0.0,
+                    rng.uniform(8.0, 30.0),
+                    length,
+                    12.0,
+                    MAT_BUILDING,
+                    _WALLS[rng.integers(len(_WALLS))],
+                )
+        elif kind == "lot":
+            length = rng.uniform(15.0, 45.0)
+            depth = rng.uniform(10.0, 25.0)
+            placed: list[tuple] = []
+            want = int(rng.poisson(length * depth / 60.0 * density))
+            for _ in range(want * 4):
+                if len(placed) >= want:
+                    break
+                cls = "Van" if rng.random() < 0.12 else "Car"
+                dims = sample_dims(rng, cls)
+                s_c = pos + rng.uniform(dims[2] / 2, length - dims[2] / 2)
+                d_c = (
+                    edge
+                    + 1.0
+                    + rng.uniform(dims[2] / 2, max(depth - dims[2] / 2, dims[2] / 2 + 0.1))
+                )
+                yaw = rng.uniform(-np.pi, np.pi)
+                # Footprint in (s, |d|): the heading (cos yaw, sin yaw) in (s, d) is mirrored on
+                # the left side.
+                rect = (s_c, d_c, dims[2] / 2, dims[1] / 2, yaw if sign > 0 else -yaw)
+                if any(_sat_overlap(rect, r, 0.4) for r in placed):
+                    continue
+                placed.append(rect)
+                b.add_object(cls, dims, s_c, sign * d_c, 0.0, yaw)
+        elif kind == "wall":
+            length = rng.uniform(5.0, 30.0)
+            d = edge + rng.uniform(0.3, 1.0) + _sagitta(road, pos, pos + length)
+            b.add_structure(
+                pos + length / 2,
+                sign * d,
+                0.0,
+                rng.uniform(1.0, 2.8),
+                length,
+                rng.uniform(0.2, 0.4),
+                MAT_WALL,
+                [0.62, 0.61, 0.58],
+            )
+        elif kind == "trees":
+            length = rng.uniform(15.0, 50.0)
+            t = pos
+            while t < pos + length:
+                d = sign * (edge + rng.uniform(1.5, 4.0))
+                trunk = rng.uniform(2.2, 3.5)
+                crown = rng.uniform(2.0, 4.5)
+                b.add_structure(t, d, 0.0, trunk + 0.3, 0.3, 0.3, MAT_TRUNK, [0.30, 0.22, 0.15])
+                green = np.array([0.18, 0.32, 0.12]) * rng.uniform(0.7, 1.3)
+                b.add_structure(t, d, trunk, trunk + crown, crown, crown, MAT_FOLIAGE, green)
+                t += rng.uniform(crown + 1.0, crown + 8.0)
+        else:
+            length = rng.uniform(5.0, 30.0)
+        pos += length + rng.uniform(0.0, 6.0)
