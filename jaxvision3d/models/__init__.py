@@ -1,7 +1,8 @@
 """Flax Linen models. Outputs are dicts with string keys; BatchNorm state lives in ``batch_stats``.
 
 Modules: ``resnet`` (ResNet-18/34/50/101 backbones with named multi-scale features, frozen BN,
-dilation, torchvision ImageNet weight import).
+dilation, torchvision ImageNet weight import), ``gac`` (Ground-Aware Convolution and its ablation
+variants), ``mono3d`` (the GAC monocular 3D detector).
 """
 
 from jaxvision3d.models import resnet
