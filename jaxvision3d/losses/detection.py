@@ -27,6 +27,7 @@ from collections.abc import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 
+from jaxvision3d.anchors import TARGET_NAMES
 from jaxvision3d.errors import ShapeError
 
 __all__ = [
@@ -39,21 +40,7 @@ __all__ = [
 ]
 
 #: Names of the 13 regression-loss terms (12 targets + facing), as logged by `detection_loss`.
-REG_TERM_NAMES: tuple[str, ...] = (
-    "dx",
-    "dy",
-    "dw",
-    "dh",
-    "cdx",
-    "cdy",
-    "z",
-    "o1",
-    "o2",
-    "w",
-    "h",
-    "l",
-    "facing",
-)
+REG_TERM_NAMES: tuple[str, ...] = (*TARGET_NAMES, "facing")
 #: GAC per-term regression weights (YOLOStereo3D uses 12 for z).
 REG_WEIGHTS: tuple[float, ...] = (1, 1, 1, 1, 1, 1, 3, 1, 1, 0.5, 0.5, 0.5, 1)
 
