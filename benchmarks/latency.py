@@ -1,0 +1,155 @@
+"""GAC latency on this machine: network, end-to-end inference, training steps, peak memory.
+
+Run: ``python -m benchmarks.latency [--quick]`` (writes benchmarks/results/latency.json).
+
+* Inference at the paper setting (288x1280, batch 1, ResNet-101, 3 stages, stride 16): the jitted
+  network alone and end to end (network + decode + NMS + hill climbing), ms/frame.
+* Post-processing alone: 200 scored candidates through decode + NMS + hill climbing (the peer:
+  8 ms for 200 candidates -> 46 boxes, PERFORMANCE_TARGETS.md).
+* Training step (targets, focal + smooth-L1, clipping, Adam) at the demo setting and at a
+  ResNet-18 paper-resolution setting (batch 2, the peer's 1188 ms workload).
+* Peak resident memory of the process (``ru_maxrss``).
+
+``--quick`` skips the ResNet-101 rows (minutes of compile on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks.common import time_fn, write_result  # noqa: E402
+from experiments import gac_mono3d  # noqa: E402
+from jaxvision3d import anchors as anchors_lib  # noqa: E402
+from jaxvision3d.postprocess import gac_postprocess  # noqa: E402
+from jaxvision3d.train import loop, optimizers, state as state_lib  # noqa: E402
+
+P2_KITTI_288 = np.array(
+    [[755.6, 0.0, 638.2, 46.1], [0.0, 755.6, 76.2, 0.23], [0.0, 0.0, 1.0, 0.0027]], np.float32
+)
+
+
+def _priors_table(anchors: np.ndarray, P2: np.ndarray) -> np.ndarray:
+    """A plausible prior table without a dataset: z ~ fy 1.5 / anchor height."""
+    h = anchors[:, 3] - anchors[:, 1]
+    table = np.zeros((len(anchors), 1, 6, 2), np.float32)
+    table[:, 0, 0, 0] = P2[1, 1] * 1.5 / h
+    table[:, 0, 0, 1] = 3.0
+    table[:, 0, 1:3, 1] = 1.0
+    table[:, 0, 3:, 0] = [1.6, 1.5, 3.9]
+    table[:, 0, 3:, 1] = [0.1, 0.1, 0.4]
+    return table
+
+
+def _setup(preset: str, **overrides):
+    cfg = gac_mono3d.get_config(preset)
+    for k, v in overrides.items():
+        section, name = k.split(".")
+        cfg[section][name] = v
+    h, w = cfg.data.input_size
+    P2 = P2_KITTI_288 * np.array([[w / 1280], [h / 288], [1.0]], np.float32)
+    anchors = anchors_lib.generate_anchors((h, w), stride=16, scales=gac_mono3d.scales(cfg))
+    head = gac_mono3d.Head(jnp.asarray(anchors), jnp.asarray(_priors_table(anchors, P2)))
+    model = gac_mono3d.make_model(cfg)
+    return cfg, P2, head, model
+
+
+def bench_inference(preset: str, label: str, **overrides) -> dict:
+    cfg, P2, head, model = _setup(preset, **overrides)
+    h, w = cfg.data.input_size
+    image = jnp.asarray(np.random.default_rng(0).normal(size=(1, h, w, 3)), jnp.float32)
+    P2b = jnp.asarray(P2)[None]
+    variables = model.init(jax.random.key(0), image, P2b, train=False)
+    net = jax.jit(lambda v, x, P: model.apply(v, x, P, train=False))
+    predict = gac_mono3d.make_predict_fn(cfg, model, head)
+    t_net = time_fn(lambda: jax.block_until_ready(net(variables, image, P2b)), repeats=5)
+    t_all = time_fn(lambda: jax.block_until_ready(predict(variables, image, P2b)), repeats=5)
+    return {f"{label}_network_ms": 1e3 * t_net["median_s"],
+            f"{label}_end_to_end_ms": 1e3 * t_all["median_s"]}
+
+
+def bench_postprocess() -> dict:
+    anchors = anchors_lib.generate_anchors((288, 1280))
+    table = _priors_table(anchors, P2_KITTI_288)
+    rng = np.random.default_rng(0)
+    mask = np.asarray(anchors_lib.anchor_ground_mask(anchors, table, P2_KITTI_288))
+    cand = rng.choice(np.flatnonzero(mask), 200, replace=False)
+    logits = rng.uniform(1.2, 5.0, (200, 1)).astype(np.float32)
+    reg = rng.normal(0, 0.1, (200, 12)).astype(np.float32)
+    facing = rng.normal(0, 2, (200,)).astype(np.float32)
+    args = (anchors[cand], logits, reg, facing, table[cand], P2_KITTI_288)
+    out = gac_postprocess(*args, max_detections=100)
+    t = time_fn(lambda: jax.block_until_ready(gac_postprocess(*args, max_detections=100)),
+                repeats=50)
+    return {"postprocess_200_candidates_ms": 1e3 * t["median_s"],
+            "postprocess_kept_boxes": int(np.asarray(out["valid"]).sum())}
+
+
+def bench_train_step(preset: str, label: str, batch_size: int, **overrides) -> dict:
+    cfg, P2, head, model = _setup(preset, **overrides)
+    h, w = cfg.data.input_size
+    rng = np.random.default_rng(0)
+    G = cfg.data.max_objects
+    boxes3d = np.zeros((batch_size, G, 7), np.float32)
+    boxes3d[:, :4] = [[-3, 1.65, 15, 1.5, 1.6, 3.9, 0.3], [2, 1.65, 25, 1.5, 1.6, 3.9, 1.2],
+                      [6, 1.65, 12, 1.5, 1.6, 3.9, -0.4], [-1, 1.65, 40, 1.5, 1.6, 3.9, 2.0]]
+    from jaxvision3d.geometry import boxes3d as B
+
+    box2d, _ = B.project_box(P2, boxes3d, image_size=(h, w))
+    mask = np.zeros((batch_size, G), bool)
+    mask[:, :4] = True
+    batch = {
+        "image": rng.normal(size=(batch_size, h, w, 3)).astype(np.float32),
+        "P2": np.broadcast_to(P2, (batch_size, 3, 4)).copy(),
+        "boxes_2d": np.asarray(box2d), "boxes_3d": boxes3d,
+        "alpha": np.zeros((batch_size, G), np.float32),
+        "classes": np.zeros((batch_size, G), np.int32), "object_mask": mask,
+        "batch_mask": np.ones(batch_size, bool),
+    }
+    variables = model.init(jax.random.key(0), batch["image"], batch["P2"], train=False)
+    tx, schedule = optimizers.make_optimizer(cfg.optim, steps_per_epoch=100)
+    state = state_lib.create_train_state(variables, tx)
+    step = jax.jit(loop.make_train_step(gac_mono3d.make_loss_fn(cfg, model, head), tx,
+                                        lr_schedule=schedule), donate_argnums=(0,))
+    key = jax.random.key(1)
+    holder = {"state": state}
+
+    def run():
+        holder["state"], metrics = step(holder["state"], batch, key)
+        jax.block_until_ready(metrics["loss"])
+
+    t = time_fn(run, repeats=5)
+    return {f"{label}_train_step_ms": 1e3 * t["median_s"], f"{label}_batch_size": batch_size,
+            f"{label}_input_size": [h, w]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    result: dict = {}
+    result.update(bench_postprocess())
+    result.update(bench_train_step("demo", "demo", 8))
+    result.update(bench_train_step("kitti", "resnet18_288x1280", 2, **{"model.backbone": "resnet18",
+                                                                      "model.width": 64}))
+    if not args.quick:
+        result.update(bench_inference("kitti", "resnet101_288x1280"))
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["peer_ms"] = {"gac_resnet101_forward": 856, "gac_resnet18_train_step_b2": 1188,
+                         "postprocess_200": 8, "source": "shared/reference/PERFORMANCE_TARGETS.md"}
+    result["thesis_gpu_s_per_frame"] = 0.05
+    path = write_result("latency", result)
+    for k, v in result.items():
+        print(f"{k:40s} {v}")
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
