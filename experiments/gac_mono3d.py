@@ -65,6 +65,7 @@ BACKBONES = {
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DATA_CACHE = pathlib.Path(__file__).resolve().parents[1] / "runs" / "data"
+SHARED_KITTI = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_object"
 
 
 # =================================================================================================
@@ -154,6 +155,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval.batch_size = 4
     c.eval.num_figures = 2 if preset == "smoke" else 6
     c.eval.figure_score = 0.5  # detections drawn in the figures
+    # Also run the trained model on these real KITTI object frames (folder holding training/);
+    # skipped when absent. The default is the project's shared sample of four labelled frames.
+    c.eval.real_kitti_root = "" if preset == "kitti" else str(SHARED_KITTI)
     return c
 
 
@@ -432,11 +436,20 @@ def to_original_frame(
     return {**dets, "boxes_2d": boxes}
 
 
-def evaluate(cfg, predict, variables, folder, val_ids, workdir: pathlib.Path, dirs) -> dict:
+def evaluate(
+    cfg, predict, variables, folder, val_ids, workdir: pathlib.Path, dirs, *, name: str = ""
+) -> dict:
+    """Predict ``val_ids`` of a KITTI ``training`` folder, write result files, run the protocol.
+
+    ``name`` puts the outputs of a second data set in ``predictions/<name>/``, ``figures/<name>/``
+    and ``kitti_eval_<name>.txt``.
+    """
     dataset = make_dataset(cfg, folder, val_ids, train=False)
     transform = make_transforms(cfg, train=False)
-    pred_dir = dirs["predictions"] / "data"
+    pred_dir = dirs["predictions"] / name / "data"
     pred_dir.mkdir(parents=True, exist_ok=True)
+    fig_dir = dirs["figures"] / name
+    fig_dir.mkdir(parents=True, exist_ok=True)
     names = list(cfg.data.classes)
     bs = cfg.eval.batch_size
     figures = []
@@ -478,9 +491,9 @@ def evaluate(cfg, predict, variables, folder, val_ids, workdir: pathlib.Path, di
     preds = kitti.read_label_folder(pred_dir, val_ids, missing="empty")
     classes = tuple(c for c in ("Car", "Pedestrian", "Cyclist") if c in names) or tuple(names)
     text, metrics = kitti_object.get_official_eval_result(gt, preds, classes=classes)
-    (workdir / "kitti_eval.txt").write_text(text)
+    (workdir / (f"kitti_eval_{name}.txt" if name else "kitti_eval.txt")).write_text(text)
     print(text)
-    draw_figures(figures, dirs["figures"], gt_folder=folder, min_score=cfg.eval.figure_score)
+    draw_figures(figures, fig_dir, gt_folder=folder, min_score=cfg.eval.figure_score)
     return metrics
 
 
@@ -618,6 +631,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     predict = make_predict_fn(cfg, model, head)
     metrics = evaluate(cfg, predict, variables, folder, val_ids, wd, dirs)
     metrics = {k: float(v) for k, v in metrics.items()}
+    real = pathlib.Path(cfg.eval.real_kitti_root) / "training" if cfg.eval.real_kitti_root else None
+    if real is not None and (real / "label_2").is_dir():
+        # The trained model on real KITTI frames (a domain gap: expect poor numbers).
+        ids = sorted(p.stem for p in (real / "label_2").glob("*.txt"))
+        real_metrics = evaluate(cfg, predict, variables, real, ids, wd, dirs, name="real_kitti")
+        metrics.update({f"real_kitti/{k}": float(v) for k, v in real_metrics.items()})
+        metrics["real_kitti/frames"] = len(ids)
     metrics["train/steps"] = int(state.step)
     metrics["train/wall_s"] = train_s
     metrics["wall_s"] = time.perf_counter() - t_start
