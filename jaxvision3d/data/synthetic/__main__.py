@@ -1,4 +1,4 @@
-"""Command line: ``python -m jaxvision3d.data.synthetic {object,sequence} --out DIR ...``.
+"""Command line: ``python -m jaxvision3d.data.synthetic {object,sequence,multi} --out DIR ...``.
 
 See :mod:`jaxvision3d.data.synthetic` for the layouts. Examples::
 
@@ -6,6 +6,8 @@ See :mod:`jaxvision3d.data.synthetic` for the layouts. Examples::
         --height 288 --width 1280
     python -m jaxvision3d.data.synthetic sequence --out data/odometry_syn --num-frames 300 \\
         --num-sequences 2 --height 192 --width 640
+    python -m jaxvision3d.data.synthetic multi --out data/multi_syn --num-frames 100 --seed 0 \\
+        --height 192 --width 640
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import sys
 import time
 
+from jaxvision3d.data.synthetic.multi import DEFAULT_SPECS, multi_rigs, write_multi_dataset
 from jaxvision3d.data.synthetic.rig import PRESETS, camera_preset
 from jaxvision3d.data.synthetic.writers import write_object_dataset, write_sequence_dataset
 
@@ -68,18 +71,26 @@ def _non_negative_float(text: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m jaxvision3d.data.synthetic",
-        description="Render the procedural driving world in the KITTI object or odometry layout.",
+        description="Render the procedural driving world in the KITTI object or odometry layout, "
+        "or as several unified-JSON datasets with different cameras and label sets (multi).",
     )
-    parser.add_argument("kind", choices=("object", "sequence"), help="which layout to write")
+    parser.add_argument(
+        "kind", choices=("object", "sequence", "multi"), help="which layout to write"
+    )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument(
         "--num-frames",
         type=_positive_int,
         required=True,
-        help="frames (object) or frames per sequence (sequence)",
+        help="frames (object), frames per sequence (sequence) or per dataset (multi)",
     )
     parser.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
-    parser.add_argument("--camera", choices=sorted(PRESETS), default="kitti", help="camera preset")
+    parser.add_argument(
+        "--camera",
+        choices=sorted(PRESETS),
+        default=None,
+        help="camera preset (default kitti; not for multi, whose datasets have their own)",
+    )
     parser.add_argument("--height", type=_size, default=None, help="image height (default: native)")
     parser.add_argument("--width", type=_size, default=None, help="image width (default: native)")
     parser.add_argument("--workers", type=_positive_int, default=1, help="rendering processes")
@@ -98,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.05,
         help="multiplicative log-normal noise of the VO depths",
     )
+    g = parser.add_argument_group("multi")
+    g.add_argument("--no-depth", action="store_true", help="do not write depth/*.png")
     return parser
 
 
@@ -108,8 +121,27 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--fps must be > 0")
     if args.camera == "kitti360_fisheye" and args.kind == "object":
         parser.error("the object layout needs a pinhole camera; kitti360_fisheye is a fisheye")
-    rig = camera_preset(args.camera, height=args.height, width=args.width)
+    if args.kind == "multi" and args.camera is not None:
+        parser.error("multi renders each dataset with its own camera preset; drop --camera")
     start = time.perf_counter()
+    if args.kind == "multi":
+        summary = write_multi_dataset(
+            args.out,
+            num_frames=args.num_frames,
+            seed=args.seed,
+            height=args.height,
+            width=args.width,
+            depth=not args.no_depth,
+            workers=args.workers,
+        )
+        rigs = multi_rigs(DEFAULT_SPECS, height=args.height, width=args.width)
+        sizes = ", ".join(
+            f"{s.name} {r.height}x{r.width}" for s, r in zip(DEFAULT_SPECS, rigs, strict=True)
+        )
+        elapsed = time.perf_counter() - start
+        print(f"multi: {summary} ({sizes}) -> {args.out} in {elapsed:.1f} s", file=sys.stderr)
+        return 0
+    rig = camera_preset(args.camera or "kitti", height=args.height, width=args.width)
     if args.kind == "object":
         summary = write_object_dataset(
             args.out,
