@@ -29,7 +29,8 @@ from benchmarks.common import time_fn, write_result  # noqa: E402
 from experiments import gac_mono3d  # noqa: E402
 from jaxvision3d import anchors as anchors_lib  # noqa: E402
 from jaxvision3d.postprocess import gac_postprocess  # noqa: E402
-from jaxvision3d.train import loop, optimizers, state as state_lib  # noqa: E402
+from jaxvision3d.train import loop, optimizers  # noqa: E402
+from jaxvision3d.train import state as state_lib
 
 P2_KITTI_288 = np.array(
     [[755.6, 0.0, 638.2, 46.1], [0.0, 755.6, 76.2, 0.23], [0.0, 0.0, 1.0, 0.0027]], np.float32
@@ -71,8 +72,10 @@ def bench_inference(preset: str, label: str, **overrides) -> dict:
     predict = gac_mono3d.make_predict_fn(cfg, model, head)
     t_net = time_fn(lambda: jax.block_until_ready(net(variables, image, P2b)), repeats=5)
     t_all = time_fn(lambda: jax.block_until_ready(predict(variables, image, P2b)), repeats=5)
-    return {f"{label}_network_ms": 1e3 * t_net["median_s"],
-            f"{label}_end_to_end_ms": 1e3 * t_all["median_s"]}
+    return {
+        f"{label}_network_ms": 1e3 * t_net["median_s"],
+        f"{label}_end_to_end_ms": 1e3 * t_all["median_s"],
+    }
 
 
 def bench_postprocess() -> dict:
@@ -86,10 +89,13 @@ def bench_postprocess() -> dict:
     facing = rng.normal(0, 2, (200,)).astype(np.float32)
     args = (anchors[cand], logits, reg, facing, table[cand], P2_KITTI_288)
     out = gac_postprocess(*args, max_detections=100)
-    t = time_fn(lambda: jax.block_until_ready(gac_postprocess(*args, max_detections=100)),
-                repeats=50)
-    return {"postprocess_200_candidates_ms": 1e3 * t["median_s"],
-            "postprocess_kept_boxes": int(np.asarray(out["valid"]).sum())}
+    t = time_fn(
+        lambda: jax.block_until_ready(gac_postprocess(*args, max_detections=100)), repeats=50
+    )
+    return {
+        "postprocess_200_candidates_ms": 1e3 * t["median_s"],
+        "postprocess_kept_boxes": int(np.asarray(out["valid"]).sum()),
+    }
 
 
 def bench_train_step(preset: str, label: str, batch_size: int, **overrides) -> dict:
@@ -98,8 +104,12 @@ def bench_train_step(preset: str, label: str, batch_size: int, **overrides) -> d
     rng = np.random.default_rng(0)
     G = cfg.data.max_objects
     boxes3d = np.zeros((batch_size, G, 7), np.float32)
-    boxes3d[:, :4] = [[-3, 1.65, 15, 1.5, 1.6, 3.9, 0.3], [2, 1.65, 25, 1.5, 1.6, 3.9, 1.2],
-                      [6, 1.65, 12, 1.5, 1.6, 3.9, -0.4], [-1, 1.65, 40, 1.5, 1.6, 3.9, 2.0]]
+    boxes3d[:, :4] = [
+        [-3, 1.65, 15, 1.5, 1.6, 3.9, 0.3],
+        [2, 1.65, 25, 1.5, 1.6, 3.9, 1.2],
+        [6, 1.65, 12, 1.5, 1.6, 3.9, -0.4],
+        [-1, 1.65, 40, 1.5, 1.6, 3.9, 2.0],
+    ]
     from jaxvision3d.geometry import boxes3d as B
 
     box2d, _ = B.project_box(P2, boxes3d, image_size=(h, w))
@@ -108,16 +118,20 @@ def bench_train_step(preset: str, label: str, batch_size: int, **overrides) -> d
     batch = {
         "image": rng.normal(size=(batch_size, h, w, 3)).astype(np.float32),
         "P2": np.broadcast_to(P2, (batch_size, 3, 4)).copy(),
-        "boxes_2d": np.asarray(box2d), "boxes_3d": boxes3d,
+        "boxes_2d": np.asarray(box2d),
+        "boxes_3d": boxes3d,
         "alpha": np.zeros((batch_size, G), np.float32),
-        "classes": np.zeros((batch_size, G), np.int32), "object_mask": mask,
+        "classes": np.zeros((batch_size, G), np.int32),
+        "object_mask": mask,
         "batch_mask": np.ones(batch_size, bool),
     }
     variables = model.init(jax.random.key(0), batch["image"], batch["P2"], train=False)
     tx, schedule = optimizers.make_optimizer(cfg.optim, steps_per_epoch=100)
     state = state_lib.create_train_state(variables, tx)
-    step = jax.jit(loop.make_train_step(gac_mono3d.make_loss_fn(cfg, model, head), tx,
-                                        lr_schedule=schedule), donate_argnums=(0,))
+    step = jax.jit(
+        loop.make_train_step(gac_mono3d.make_loss_fn(cfg, model, head), tx, lr_schedule=schedule),
+        donate_argnums=(0,),
+    )
     key = jax.random.key(1)
     holder = {"state": state}
 
@@ -126,8 +140,11 @@ def bench_train_step(preset: str, label: str, batch_size: int, **overrides) -> d
         jax.block_until_ready(metrics["loss"])
 
     t = time_fn(run, repeats=5)
-    return {f"{label}_train_step_ms": 1e3 * t["median_s"], f"{label}_batch_size": batch_size,
-            f"{label}_input_size": [h, w]}
+    return {
+        f"{label}_train_step_ms": 1e3 * t["median_s"],
+        f"{label}_batch_size": batch_size,
+        f"{label}_input_size": [h, w],
+    }
 
 
 def main() -> None:
@@ -137,13 +154,20 @@ def main() -> None:
     result: dict = {}
     result.update(bench_postprocess())
     result.update(bench_train_step("demo", "demo", 8))
-    result.update(bench_train_step("kitti", "resnet18_288x1280", 2, **{"model.backbone": "resnet18",
-                                                                      "model.width": 64}))
+    result.update(
+        bench_train_step(
+            "kitti", "resnet18_288x1280", 2, **{"model.backbone": "resnet18", "model.width": 64}
+        )
+    )
     if not args.quick:
         result.update(bench_inference("kitti", "resnet101_288x1280"))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    result["peer_ms"] = {"gac_resnet101_forward": 856, "gac_resnet18_train_step_b2": 1188,
-                         "postprocess_200": 8, "source": "shared/reference/PERFORMANCE_TARGETS.md"}
+    result["peer_ms"] = {
+        "gac_resnet101_forward": 856,
+        "gac_resnet18_train_step_b2": 1188,
+        "postprocess_200": 8,
+        "source": "shared/reference/PERFORMANCE_TARGETS.md",
+    }
     result["thesis_gpu_s_per_frame"] = 0.05
     path = write_result("latency", result)
     for k, v in result.items():

@@ -2,10 +2,11 @@
 
 Modules: ``resnet`` (ResNet-18/34/50/101 backbones with named multi-scale features, frozen BN,
 dilation, torchvision ImageNet weight import), ``gac`` (Ground-Aware Convolution and its ablation
-variants), ``mono3d`` (the GAC monocular 3D detector).
+variants), ``mono3d`` (the GAC monocular 3D detector), ``fsnet`` (FSNet's depth network: ResNet
+encoder, U-Net decoder, multichannel / sigmoid / exp depth heads, camera-aware bins, uncertainty).
 """
 
-from jaxvision3d.models import resnet
+from jaxvision3d.models import fsnet, gac, mono3d, resnet
 from jaxvision3d.models.resnet import (
     ResNet,
     ResNet18,
@@ -17,6 +18,9 @@ from jaxvision3d.models.resnet import (
 )
 
 __all__ = [
+    "fsnet",
+    "gac",
+    "mono3d",
     "resnet",
     "ResNet",
     "ResNet18",

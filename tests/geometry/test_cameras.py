@@ -428,10 +428,12 @@ def test_resize_convention_matches_cv2_resize():
         # The new image's pixel (cx', cy') samples the old image at (cx, cy).
         i, j = int(np.floor(small.cy)), int(np.floor(small.cx))
         fy, fx = float(small.cy) - i, float(small.cx) - j
-        bil = lambda img: (
-            (1 - fy) * ((1 - fx) * img[i, j] + fx * img[i, j + 1])
-            + fy * ((1 - fx) * img[i + 1, j] + fx * img[i + 1, j + 1])
-        )
+
+        def bil(img, i=i, j=j, fy=fy, fx=fx):
+            return (1 - fy) * ((1 - fx) * img[i, j] + fx * img[i, j + 1]) + fy * (
+                (1 - fx) * img[i + 1, j] + fx * img[i + 1, j + 1]
+            )
+
         np.testing.assert_allclose([bil(ru), bil(rv)], [30.0, 20.0], atol=1e-6)
 
 
