@@ -10,7 +10,8 @@ Run: ``python -m benchmarks.latency [--quick]`` (writes benchmarks/results/laten
   ResNet-18 paper-resolution setting (batch 2, the peer's 1188 ms workload).
 * Peak resident memory of the process (``ru_maxrss``).
 
-``--quick`` skips the ResNet-101 rows (minutes of compile on 2 cores).
+``--quick`` skips the ResNet-101 rows (minutes of compile on 2 cores); ``--paper-train-step`` adds
+the paper's training step (ResNet-101, 288x1280, batch 8; tens of seconds per step on a CPU).
 """
 
 from __future__ import annotations
@@ -98,7 +99,9 @@ def bench_postprocess() -> dict:
     }
 
 
-def bench_train_step(preset: str, label: str, batch_size: int, **overrides) -> dict:
+def bench_train_step(
+    preset: str, label: str, batch_size: int, *, repeats: int = 5, **overrides
+) -> dict:
     cfg, P2, head, model = _setup(preset, **overrides)
     h, w = cfg.data.input_size
     rng = np.random.default_rng(0)
@@ -139,7 +142,7 @@ def bench_train_step(preset: str, label: str, batch_size: int, **overrides) -> d
         holder["state"], metrics = step(holder["state"], batch, key)
         jax.block_until_ready(metrics["loss"])
 
-    t = time_fn(run, repeats=5)
+    t = time_fn(run, repeats=repeats, warmup=1 if repeats < 5 else 2)
     return {
         f"{label}_train_step_ms": 1e3 * t["median_s"],
         f"{label}_batch_size": batch_size,
@@ -150,8 +153,11 @@ def bench_train_step(preset: str, label: str, batch_size: int, **overrides) -> d
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--paper-train-step", action="store_true")
     args = parser.parse_args()
     result: dict = {}
+    if args.paper_train_step:
+        result.update(bench_train_step("kitti", "paper_resnet101", 8, repeats=2))
     result.update(bench_postprocess())
     result.update(bench_train_step("demo", "demo", 8))
     result.update(
