@@ -11,8 +11,8 @@ Run: ``python -m benchmarks.latency [--quick]`` (writes benchmarks/results/laten
 * Peak resident memory of the process (``ru_maxrss``).
 
 ``--quick`` skips the ResNet-101 rows (minutes of compile on 2 cores); ``--paper-train-step`` adds
-the paper's training step (ResNet-101, 288x1280, batch 8): on this 2-core CPU the whole run did
-not finish within 580 s, so this row has not been measured here.
+the paper's training step (ResNet-101, 288x1280, batch 8): about 129 s per step and 19 GB peak
+memory on this 2-core CPU (measured alone: benchmarks/results/latency_paper_train_step.json).
 """
 
 from __future__ import annotations
