@@ -424,11 +424,8 @@ def make_predict_fn(cfg, model, head: Head):
 # =================================================================================================
 # Evaluation
 # =================================================================================================
-def to_original_frame(
-    dets: dict, sample_P2_net: np.ndarray, original_P2: np.ndarray, crop_top: int, scale: float
-) -> dict:
+def to_original_frame(dets: dict, *, crop_top: int, scale: float) -> dict:
     """Map network-image 2D boxes back to the original image (3D boxes are frame-independent)."""
-    del sample_P2_net, original_P2
     boxes = np.array(dets["boxes_2d"], np.float64)
     # Resize used the cv2 pixel-centre convention: u_net = (u + 0.5) s - 0.5.
     boxes = (boxes + 0.5) / scale - 0.5
@@ -472,7 +469,7 @@ def evaluate(
             keep = d["valid"]
             h0 = sample["image"].shape[0]
             scale = cfg.data.input_size[0] / (h0 - cfg.data.crop_top)
-            d = to_original_frame(d, None, None, cfg.data.crop_top, scale)
+            d = to_original_frame(d, crop_top=cfg.data.crop_top, scale=scale)
             objects = kitti.KittiObjects.from_arrays(
                 name=np.array([names[c] for c in d["classes"][keep]], dtype=object),
                 truncated=np.full(keep.sum(), -1.0),
