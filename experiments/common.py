@@ -17,6 +17,7 @@ import json
 import pathlib
 import sys
 from collections.abc import Callable
+from typing import Any
 
 import ml_collections
 
@@ -32,6 +33,35 @@ def workdir_layout(workdir: str | pathlib.Path) -> dict[str, pathlib.Path]:
     return dirs
 
 
+class StepBatches:
+    """``batch_fn(step)`` for :func:`jaxvision3d.train.loop.fit` over a ``Loader``.
+
+    Step ``s`` is batch ``s % len(loader)`` of epoch ``s // len(loader)`` (deterministic, so a
+    resumed run sees the batches an uninterrupted one would); consecutive steps reuse one
+    prefetching epoch iterator. ``convert`` turns a host batch into what the train step takes.
+    """
+
+    def __init__(self, loader, convert: Callable[[dict], Any] = lambda b: b):
+        self.loader = loader
+        self.convert = convert
+        self.n = len(loader)
+        self._it = None
+        self._next = None
+
+    def __call__(self, step: int):
+        epoch, index = divmod(step, self.n)
+        if self._it is None or self._next != (epoch, index):
+            self._it = iter(self.loader.iter_epoch(epoch, start=index))
+        batch = next(self._it, None)
+        if batch is None:  # the epoch ended exactly here
+            self._it = iter(self.loader.iter_epoch(epoch + 1, start=0))
+            batch = next(self._it)
+        self._next = (epoch, index + 1) if index + 1 < self.n else (epoch + 1, 0)
+        if self._next[1] == 0:
+            self._it = None
+        return self.convert(batch)
+
+
 def write_config(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> None:
     path = pathlib.Path(workdir) / "config.json"
     path.write_text(config.to_json_best_effort(indent=2) + "\n")
@@ -45,7 +75,7 @@ def write_metrics(metrics: dict, workdir: str | pathlib.Path) -> pathlib.Path:
 
 def main(module_file: str, train_and_evaluate: Callable, default_workdir: str | None = None):
     """Run an experiment module as a program (absl flags, ml_collections config)."""
-    from absl import app, flags
+    from absl import app, flags, logging
     from ml_collections import config_flags
 
     name = pathlib.Path(module_file).stem
@@ -57,6 +87,8 @@ def main(module_file: str, train_and_evaluate: Callable, default_workdir: str | 
     def _run(argv):
         if len(argv) > 1:
             raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+        if not flags.FLAGS["verbosity"].present:  # orbax logs every save at INFO
+            logging.set_verbosity(logging.WARNING)
         metrics = train_and_evaluate(config_flag.value, flags.FLAGS.workdir)
         json.dump(metrics, sys.stdout, indent=2, sort_keys=True)
         print()

@@ -240,29 +240,6 @@ def device_batch(batch: dict) -> dict:
     return out
 
 
-class StepBatches:
-    """``batch_fn(step)`` for `loop.fit` over a `Loader`: epoch = step // len, with prefetch."""
-
-    def __init__(self, loader):
-        self.loader = loader
-        self.n = len(loader)
-        self._it = None
-        self._next = None
-
-    def __call__(self, step: int) -> dict:
-        epoch, index = divmod(step, self.n)
-        if self._it is None or self._next != (epoch, index):
-            self._it = iter(self.loader.iter_epoch(epoch, start=index))
-        batch = next(self._it, None)
-        if batch is None:  # the epoch ended exactly here
-            self._it = iter(self.loader.iter_epoch(epoch + 1, start=0))
-            batch = next(self._it)
-        self._next = (epoch, index + 1) if index + 1 < self.n else (epoch + 1, 0)
-        if self._next[1] == 0:
-            self._it = None
-        return device_batch(batch)
-
-
 # =================================================================================================
 # Anchors and priors
 # =================================================================================================
@@ -604,7 +581,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         loop.make_train_step(make_loss_fn(cfg, model, head), tx, lr_schedule=schedule),
         donate_argnums=(0,),
     )
-    batches = StepBatches(loader)
+    batches = common.StepBatches(loader, device_batch)
     state = loop.fit(
         state,
         step_fn,

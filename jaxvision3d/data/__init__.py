@@ -6,5 +6,6 @@ format for custom data, with KITTI and nuScenes converters); ``sequence`` is the
 posed-sequence base. ``synthetic`` renders the embedded procedural driving world in those
 layouts. ``transforms`` (crop, resize, mirror, photometric, affine; cameras updated with the
 images), ``loader`` (deterministic, resumable, padded batches with prefetch) and
-``stereo_targets`` (OpenCV block matching disparity targets).
+``stereo_targets`` (OpenCV block matching disparity targets) and ``flow_masks`` (OpenCV optical
+flow + epipolar test: cached masks of independently moving objects for FSNet).
 """

@@ -25,7 +25,10 @@ Sample dict keys (all optional except one image; unknown keys are passed through
   - ``P2``, ``P3``, ``P``: ``(3, 4)`` projection matrices from the rectified camera-0 frame (or
     the camera's own frame) to the image; ``K``: ``(3, 3)`` intrinsics.
 
-* Dense maps: ``depth`` ``(H, W)`` metres (0 = unknown), resampled with nearest neighbours.
+* Dense maps (:data:`DENSE_KEYS`), resampled with nearest neighbours, zero outside the input
+  after a warp or pad: ``depth`` ``(H, W)`` metres (0 = unknown); ``valid_mask`` ``(H, W)``
+  uint8 (1 = usable pixel: ego-vehicle mask, image area after padding); ``motion_mask``
+  ``(H, W)`` uint8 (1 = independently moving) or a dict ``{source name: (H, W)}``.
 
 * Objects (first axis ``N``, selected together by :class:`FilterObjects` and padded together by
   the loader; see :data:`OBJECT_KEYS`):
@@ -103,8 +106,8 @@ Sample = dict[str, Any]
 IMAGE_KEYS = ("image", "image_right", "frames")
 #: (3, 4) projection matrices updated by every geometric transform (``K`` (3, 3) as well).
 CAMERA_KEYS = ("P2", "P3", "P")
-#: Dense per-pixel maps resampled with nearest neighbours.
-DENSE_KEYS = ("depth",)
+#: Dense per-pixel maps resampled with nearest neighbours (a map or a dict of maps).
+DENSE_KEYS = ("depth", "valid_mask", "motion_mask")
 #: Per-object arrays (first axis N).
 OBJECT_KEYS = (
     "boxes_3d",
@@ -293,10 +296,11 @@ def image_size(sample: Mapping[str, Any]) -> tuple[int, int]:
             sizes.setdefault(arr.shape[:2], key)
     for key in DENSE_KEYS:
         if key in sample and sample[key] is not None:
-            arr = np.asarray(sample[key])
-            if arr.ndim != 2:
-                raise ShapeError(f"{key} must be (H, W), got {arr.shape}")
-            sizes.setdefault(arr.shape, key)
+            for m in _iter_images(sample[key]):
+                arr = np.asarray(m)
+                if arr.ndim != 2:
+                    raise ShapeError(f"{key} must be (H, W), got {arr.shape}")
+                sizes.setdefault(arr.shape, key)
     if not sizes:
         raise ShapeError(f"sample has no image (keys: {sorted(sample)})")
     if len(sizes) > 1:
@@ -359,9 +363,10 @@ def apply_pixel_affine(
     out = dict(sample)
     for key in _image_keys(sample):
         out[key] = _map_images(sample[key], image_fn)
+    dense = dense_fn or image_fn
     for key in DENSE_KEYS:
         if sample.get(key) is not None:
-            out[key] = (dense_fn or image_fn)(np.asarray(sample[key]))
+            out[key] = _map_images(sample[key], lambda d: dense(np.asarray(d)))
     for key in CAMERA_KEYS:
         if key in sample:
             out[key] = A @ _check_matrix(sample[key], (3, 4), key)

@@ -138,3 +138,34 @@ def bev_image(
             cv2.polylines(out, [poly], True, color, 2, cv2.LINE_AA)
             cv2.line(out, tuple(poly[0]), tuple(poly[3]), color, 4, cv2.LINE_AA)  # front edge
     return out
+
+
+def bev_point_clouds(
+    clouds: Sequence[np.ndarray],
+    *,
+    colors: Sequence = ((120, 120, 120),),
+    x_range=(-30.0, 30.0),
+    z_range=(0.0, 60.0),
+    resolution: float = 0.1,
+) -> np.ndarray:
+    """Bird's-eye view (x right, z up the image) of camera-frame point clouds, drawn in order.
+
+    Args:
+      clouds: ``(N_k, 3)`` camera-frame points per cloud (metres).
+      colors: per cloud, one RGB colour or ``(N_k, 3)`` per-point colours (uint8).
+      x_range, z_range: metres shown; resolution: metres per pixel.
+
+    Returns:
+      ``(H, W, 3)`` uint8 RGB on white, with 10 m range lines.
+    """
+    out = bev_image(None, (), x_range=x_range, z_range=z_range, resolution=resolution)
+    h, w = out.shape[:2]
+    for k, pts in enumerate(clouds):
+        pts = np.asarray(pts, np.float64).reshape(-1, 3)
+        col = np.asarray(colors[k % len(colors)], np.uint8)
+        col = np.broadcast_to(col, (len(pts), 3)) if col.ndim == 1 else col.reshape(-1, 3)
+        u = np.floor((pts[:, 0] - x_range[0]) / resolution).astype(np.int64)
+        v = np.floor((z_range[1] - pts[:, 2]) / resolution).astype(np.int64)
+        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        out[v[ok], u[ok]] = col[ok]
+    return out

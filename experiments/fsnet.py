@@ -1,0 +1,935 @@
+"""FSNet: self-supervised full-scale monocular depth with real poses (thesis chapter 5).
+
+The pipeline of the reference (Owen-Liuyuxuan/FSNet ``MonoDepthWPose`` + ``DistillWPoseMeta``):
+posed image sequences (no pose network: the relative poses come from the data set, so the
+photometric loss fixes the metric scale), a ResNet + U-Net depth network with the multichannel
+log-bin output, the photometric loss with auto-masking, out-of-view handling, an optional
+optical-flow epipolar mask of moving objects and edge-aware smoothness; then a student trained
+from scratch with the photometric loss plus the Laplacian self-distillation loss against the frozen
+teacher; then evaluation on the Eigen protocol both at full scale and median-scaled, with and
+without the test-time post-optimisation that fuses sparse VO depth (3D SLIC + KKT solve).
+
+Commands::
+
+    # the embedded synthetic sequences (generated and cached on first use), CPU minutes
+    python -m experiments.fsnet --config=experiments/fsnet.py:demo --workdir=runs/fsnet_demo
+    # one stage only (the others are read from the workdir)
+    python -m experiments.fsnet --config=experiments/fsnet.py:demo --config.stage=teacher ...
+    # paper settings on KITTI odometry-layout sequences (sequences/NN/image_2, poses/NN.txt)
+    python -m experiments.fsnet --config=experiments/fsnet.py:kitti_raw \\
+        --config.data.root=/data/kitti_odometry --workdir=runs/fsnet_kitti
+
+Stages (``--config.stage``): ``teacher`` (photometric training, ``workdir/teacher``),
+``student`` (photometric + distillation from the teacher checkpoint, ``workdir/student``),
+``eval`` (the student, or the teacher with ``--config.eval.model=teacher``), ``all`` (default:
+the three in order). Every training stage resumes from its latest checkpoint.
+
+Presets: ``smoke`` (seconds; tests), ``demo`` (synthetic, CPU minutes), ``kitti_raw``,
+``kitti360`` and ``nuscenes`` (the paper settings: 192x640 (nuScenes 288x512 with camera-aware
+bins, ``base_fx`` 369, 64 bins), batch 12, Adam 1e-4, StepLR(15, 0.1), 20 epochs, clip 35,
+RandomWarpAffine + mirror + colour augmentation). Data sets in the KITTI odometry layout
+(``data.kind=kitti_odometry``) are read directly; the synthetic world writes that layout.
+
+Ablations of the thesis (equal budget): ``--config.model.head=sigmoid|exp|multichannel``,
+``--config.loss.motion_mask=True`` (epipolar flow mask, OpenCV flow replacing ArFlow, see
+:mod:`jaxvision3d.data.flow_masks`), distillation (student vs teacher) and the post-optimisation
+variants (3D SLIC, 2D SLIC, ``lambda0 = 0``, ``lambda2 = 0``), which every evaluation reports.
+
+Outputs: ``metrics.json`` (``depth/abs_rel`` full scale, ``depth/abs_rel_median_scaled``,
+``depth/median_ratio``, ``post_opt/...`` and the variants), ``figures/`` (input, depth, error map,
+bird's-eye point cloud), TensorBoard events and JSONL metrics per stage. Expected results:
+``benchmarks/results/fsnet_demo.json`` (see the README).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import pathlib
+import time
+from collections.abc import Sequence
+
+import cv2
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from experiments import common
+from jaxvision3d import viz
+from jaxvision3d.data import kitti_odometry, synthetic
+from jaxvision3d.data import loader as loader_lib
+from jaxvision3d.data import transforms as T
+from jaxvision3d.errors import Jaxvision3dError
+from jaxvision3d.eval import depth as depth_eval
+from jaxvision3d.geometry import cameras
+from jaxvision3d.losses import distill, photometric
+from jaxvision3d.models import fsnet, resnet
+from jaxvision3d.postprocess import post_opt
+from jaxvision3d.train import checkpoint, loop, optimizers
+from jaxvision3d.train import state as state_lib
+
+ENCODERS = {
+    "tiny": resnet.ResNetTiny,
+    "resnet18": resnet.ResNet18,
+    "resnet34": resnet.ResNet34,
+}
+DATA_CACHE = pathlib.Path(__file__).resolve().parents[1] / "runs" / "data"
+PRESETS = ("smoke", "demo", "kitti_raw", "kitti360", "nuscenes")
+STAGES = ("all", "teacher", "student", "eval")
+#: Post-optimisation variants evaluated every time (the thesis' ablation).
+POST_OPT_VARIANTS = {
+    "post_opt": {},
+    "post_opt_2d_slic": {"use_depth": False},
+    "post_opt_lambda0_0": {"lambda0": 0.0},
+    "post_opt_lambda2_0": {"lambda2": 0.0},
+}
+
+
+# =================================================================================================
+# Config
+# =================================================================================================
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    preset = arg or "demo"
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}: one of {PRESETS}")
+    paper = preset in ("kitti_raw", "kitti360", "nuscenes")
+    c = ml_collections.ConfigDict()
+    c.preset = preset
+    c.stage = "all"
+    c.seed = 0 if not paper else 123
+
+    c.data = ml_collections.ConfigDict()
+    c.data.kind = "kitti_odometry" if paper else "synthetic"
+    c.data.root = ""  # kitti_odometry layout: sequences/NN/..., poses/NN.txt
+    c.data.cache_dir = str(DATA_CACHE)
+    c.data.camera = "nuscenes_front" if preset == "nuscenes" else "kitti"  # synthetic rig preset
+    c.data.camera_model = "pinhole"  # "pinhole" | "mei" | "kb" (fisheye: experiments.fsnet_fisheye)
+    c.data.image = "image_2"
+    c.data.render_size = {"smoke": (64, 192), "demo": (64, 224)}.get(preset, (192, 640))
+    c.data.num_sequences = {"smoke": 1, "demo": 8}.get(preset, 0)  # synthetic training sequences
+    c.data.frames_per_sequence = {"smoke": 6, "demo": 120}.get(preset, 0)
+    c.data.val_sequences_count = {"smoke": 1, "demo": 2}.get(preset, 0)  # synthetic, after train
+    c.data.val_frames_per_sequence = {"smoke": 5, "demo": 42}.get(preset, 0)
+    c.data.train_sequences = ()  # kitti_odometry: ids, e.g. (0, 1, 2)
+    c.data.val_sequences = ()
+    c.data.depth_folder = "depth_2"  # z-depth ground truth per sequence (uint16 / 256 m), 0 = none
+    c.data.distance_folder = ""  # radial-distance ground truth (fisheye: "distance_2")
+    c.data.vo_folder = "vo_depth_2"  # sparse VO depth per sequence (uint16 / 256 m)
+    c.data.vo_scale = 256.0  # PNG value per metre (the reference's own maps: 65535 / 120)
+    # Synthetic: road users also move across the road (lane changes, crossing pedestrians), which
+    # an epipolar flow mask can detect (motion along the road keeps the flow on the epipolar line).
+    c.data.crossing = False
+    c.data.vo_points = 500
+    c.data.vo_noise = 0.05
+    c.data.frame_offsets = (-1, 1)
+    c.data.filter_static = True
+    c.data.static_threshold = 0.03
+    c.data.input_size = {"smoke": (64, 192), "demo": (64, 224), "nuscenes": (288, 512)}.get(
+        preset, (192, 640)
+    )
+    c.data.warp_affine = paper  # RandomWarpAffine(scale 0.6-1.4, shift border 128)
+    c.data.mirror = preset != "smoke"
+    c.data.photometric = preset != "smoke"
+    # Ego-vehicle mask: an image file (non-zero = usable pixel), "" for none, or "auto":
+    # <root>/calibration/ego_mask_image_0X.png when it exists (the synthetic fisheye layout).
+    c.data.ego_mask = ""
+    c.data.batch_size = {"smoke": 2, "demo": 8}.get(preset, 12)
+    c.data.num_workers = 0 if preset == "smoke" else 2
+
+    c.model = ml_collections.ConfigDict()
+    c.model.encoder = {"smoke": "tiny"}.get(preset, "resnet18")
+    c.model.width = {"smoke": 8, "demo": 32}.get(preset, 64)  # encoder stem width (torchvision 64)
+    c.model.num_ch_dec = (4, 4, 8, 8, 16) if preset == "smoke" else (16, 32, 64, 128, 256)
+    c.model.scales = (0, 1, 2, 3)
+    c.model.head = "multichannel"  # ablations: "sigmoid" (monodepth2), "exp"
+    c.model.num_bins = 64 if preset == "nuscenes" else 16
+    c.model.d_min = 0.5
+    c.model.d_max = 100.0
+    c.model.base_fx = 369.0 if preset == "nuscenes" else 0.0  # 0: no camera-aware bins
+    c.model.depth_type = "z"  # "radial" for fisheye networks
+    c.model.pretrained = ""  # torchvision-layout ImageNet weights for the encoder
+
+    c.loss = ml_collections.ConfigDict()
+    c.loss.smoothness_weight = 1e-3 if preset in ("smoke", "demo") else 1e-5
+    c.loss.automask = True
+    c.loss.overlap_penalty = 100.0
+    c.loss.motion_mask = False  # the epipolar optical-flow mask (off in the reference configs)
+    c.loss.flow_method = "farneback"  # or "dis"
+    c.loss.flow_threshold = 5.0  # pixels at KITTI's 1242 px width, scaled to the image width
+    c.loss.distill_weight = 0.3
+    c.loss.distill_space = "log"  # thesis; "depth" is the reference code's variant
+
+    steps = {"smoke": 2, "demo": 400}.get(preset, 0)
+    c.optim = optimizers.default_config(
+        name="adam",
+        lr=1e-4 if paper else 1e-3 if preset == "demo" else 1e-4,
+        grad_clip_norm=35.0,
+        schedule="step" if paper else "cosine",
+        unit="epochs" if paper else "steps",
+        step_size=15,
+        gamma=0.1,
+        t_max=max(steps, 1),
+        eta_min=5e-5 if preset == "demo" else 1e-5,
+        warmup=0 if preset == "smoke" or paper else 50,
+    )
+    c.train = ml_collections.ConfigDict()
+    c.train.teacher_steps = steps  # 0 -> epochs * steps per epoch
+    c.train.student_steps = steps
+    c.train.epochs = 20
+    c.train.ckpt_every = {"smoke": 1, "demo": 250}.get(preset, 2000)
+    c.train.log_every = 1 if preset == "smoke" else 10
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.model = "student"  # or "teacher"
+    c.eval.batch_size = 2 if preset == "smoke" else 6
+    c.eval.min_depth = depth_eval.MIN_DEPTH
+    c.eval.max_depth = depth_eval.MAX_DEPTH
+    c.eval.crop = "garg"  # Eigen / Garg crop; "" for none
+    c.eval.every = 1  # evaluate every k-th validation frame
+    c.eval.post_opt = True
+    c.eval.lambda0 = post_opt.LAMBDA0
+    c.eval.lambda1 = post_opt.LAMBDA1
+    c.eval.lambda2 = post_opt.LAMBDA2
+    c.eval.slic_grid = (10, 18)
+    c.eval.slic_iters = 3
+    c.eval.num_figures = 1 if preset == "smoke" else 4
+    return c
+
+
+# =================================================================================================
+# Data
+# =================================================================================================
+def synthetic_rig(cfg) -> synthetic.CameraRig:
+    h, w = cfg.data.render_size
+    return synthetic.camera_preset(cfg.data.camera, height=h, width=w)
+
+
+def synthetic_root(cfg) -> pathlib.Path:
+    """The cached synthetic sequences of this config: training sequences first, then validation.
+
+    Generated on first use (``DONE`` marks a complete data set).
+    """
+    h, w = cfg.data.render_size
+    d = cfg.data
+    spec = [d.camera, h, w, d.num_sequences, d.frames_per_sequence, d.val_sequences_count]
+    spec += [d.val_frames_per_sequence, d.vo_points, d.vo_noise, cfg.seed]
+    spec += ["crossing"] if d.crossing else []  # keeps the keys of existing caches
+    key = "sequence_" + hashlib.sha1(json.dumps(spec).encode()).hexdigest()[:10]
+    root = pathlib.Path(d.cache_dir) / f"{key}_{d.camera}_{h}x{w}"
+    if not (root / "DONE").exists():
+        t0 = time.perf_counter()
+        rig = synthetic_rig(cfg)
+        # Training and validation sequences are different scenes: sequence numbers differ.
+        synthetic.write_sequence_dataset(
+            root / "train",
+            num_frames=d.frames_per_sequence,
+            num_sequences=d.num_sequences,
+            seed=cfg.seed,
+            rig=rig,
+            vo_points=d.vo_points,
+            vo_noise=d.vo_noise,
+            crossing=d.crossing,
+            workers=max(1, d.num_workers),
+        )
+        synthetic.write_sequence_dataset(
+            root / "val",
+            num_frames=d.val_frames_per_sequence,
+            num_sequences=d.val_sequences_count,
+            seed=cfg.seed + 1_000,
+            rig=rig,
+            vo_points=d.vo_points,
+            vo_noise=d.vo_noise,
+            crossing=d.crossing,
+            workers=max(1, d.num_workers),
+        )
+        (root / "DONE").write_text(f"{time.perf_counter() - t0:.1f} s\n")
+    return root
+
+
+def open_sequences(cfg, split: str) -> list[kitti_odometry.KittiOdometrySequence]:
+    """The posed sequences of a split (``"train"`` or ``"val"``)."""
+    d = cfg.data
+    if d.kind == "synthetic":
+        root = synthetic_root(cfg) / split
+        ids = sorted(p.name for p in (root / "sequences").iterdir() if p.is_dir())
+    elif d.kind in ("kitti_odometry", "kitti360"):
+        if not d.root:
+            raise Jaxvision3dError(f"data.kind={d.kind} needs --config.data.root")
+        root = pathlib.Path(d.root)
+        ids = list(d.train_sequences if split == "train" else d.val_sequences)
+        if not ids:
+            raise Jaxvision3dError(f"set --config.data.{split}_sequences for {root}")
+    else:
+        raise Jaxvision3dError(
+            f"unknown data.kind {d.kind!r}: synthetic, kitti_odometry or kitti360"
+        )
+    offsets = tuple(d.frame_offsets) if split == "train" else ()
+    if d.kind == "kitti360":
+        from jaxvision3d.data import kitti360
+
+        # KITTI-360 drives: ids are drive names; validation ground truth (uint16 / 256 m) in
+        # <root>/<depth_folder>/<drive>/%010d.png, ego mask from data.ego_mask.
+        return [
+            kitti360.Kitti360Drive(
+                root,
+                drive,
+                camera=d.image,
+                frame_offsets=offsets,
+                filter_static=d.filter_static and split == "train",
+                static_threshold=d.static_threshold,
+                mask_path=d.ego_mask or None,
+                depth_dir=root / d.depth_folder / drive if split == "val" else None,
+            )
+            for drive in ids
+        ]
+    return [
+        kitti_odometry.KittiOdometrySequence(
+            root,
+            s,
+            camera=d.image,
+            frame_offsets=offsets,
+            filter_static=d.filter_static and split == "train",
+            static_threshold=d.static_threshold,
+        )
+        for s in ids
+    ]
+
+
+def camera_arrays(camera: cameras.Camera) -> tuple[np.ndarray, np.ndarray]:
+    """``(K (3, 3), dist (5,))`` of a camera: the arrays a batch carries (see
+    :func:`batch_camera`)."""
+    K = np.asarray(camera.K, np.float64)
+    if isinstance(camera, cameras.Pinhole):
+        dist = np.zeros(5)
+    elif isinstance(camera, cameras.MeiUnified):
+        dist = np.array([camera.xi, camera.k1, camera.k2, camera.p1, camera.p2], np.float64)
+    elif isinstance(camera, cameras.KannalaBrandt):
+        dist = np.array([camera.k1, camera.k2, camera.k3, camera.k4, 0.0], np.float64)
+    else:
+        raise Jaxvision3dError(f"unsupported camera {type(camera).__name__}")
+    return K, dist.astype(np.float32)
+
+
+def sequence_camera(cfg, seq) -> tuple[np.ndarray, np.ndarray]:
+    """``(K, dist)`` of a sequence's camera at its image size.
+
+    KITTI-360 drives carry their camera; KITTI odometry-layout sequences are pinhole (``K`` from
+    ``calib.txt``) unless ``data.camera_model="mei"``, when the Mei model is read from
+    ``<root>/calibration/image_0X.yaml`` (the synthetic fisheye layout, KITTI-360's files).
+    """
+    if hasattr(seq, "camera") and isinstance(seq.camera, cameras.MeiUnified | cameras.Pinhole):
+        return camera_arrays(seq.camera)
+    model = cfg.data.camera_model
+    if model == "pinhole":
+        return np.asarray(seq.K, np.float64), np.zeros(5, np.float32)
+    if model == "mei":
+        path = seq.root / "calibration" / f"image_{int(cfg.data.image[-1]):02d}.yaml"
+        cam, size = cameras.read_kitti360_yaml(path)
+        h, w = seq.load_image(int(seq.frames[0])).shape[:2]
+        if (h, w) != tuple(size):
+            raise Jaxvision3dError(
+                f"{path}: calibrated for {size[0]}x{size[1]} but the images are {h}x{w}"
+            )
+        return camera_arrays(cam)
+    raise Jaxvision3dError(f"camera_model {model!r}: pinhole or mei (from the calibration yaml)")
+
+
+class FrameDataset:
+    """Target frames of several sequences as transform-ready samples.
+
+    Training samples: ``image`` (target), ``frames`` {source name: image}, ``K``, ``dist`` (5,),
+    ``T_src_tgt`` {source name: (4, 4)}, ``valid_mask`` and optionally ``motion_mask``.
+    Evaluation samples (``eval_maps=True``): ``image``, ``K``, ``dist``, ``valid_mask`` and the
+    ground truth ``gt`` (depth; metres, 0 = none) and ``vo`` (sparse VO depth) at the native size,
+    kept out of the transforms under the ``eval/`` prefix, plus ``name``.
+    """
+
+    def __init__(
+        self,
+        sequences: Sequence,
+        *,
+        cams: Sequence[tuple[np.ndarray, np.ndarray]],
+        ego_mask: np.ndarray | None = None,
+        motion_masks: Sequence | None = None,
+        eval_maps: dict | None = None,
+        every: int = 1,
+    ):
+        self.sequences = list(sequences)
+        self.cams = list(cams)
+        self.ego_mask = ego_mask
+        self.motion_masks = None if motion_masks is None else list(motion_masks)
+        self.eval_maps = eval_maps
+        self.index = [
+            (s, i) for s, seq in enumerate(self.sequences) for i in range(0, len(seq), every)
+        ]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _map(self, seq, folder: str, frame: int, scale: float) -> np.ndarray:
+        path = seq.sequence_dir / folder / f"{frame:06d}.png"
+        return read_depth_map(path, scale)
+
+    def __getitem__(self, i: int) -> dict:
+        s, j = self.index[i]
+        seq = self.sequences[s]
+        raw = seq[j]
+        image = raw["image"]["cur"]
+        K, dist = self.cams[s]
+        out = {
+            "image": image,
+            "K": K.copy(),
+            "dist": dist.copy(),
+            "valid_mask": (
+                np.asarray(raw["mask"], np.uint8)  # KITTI-360 drives with a mask
+                if "mask" in raw
+                else np.ones(image.shape[:2], np.uint8)
+                if self.ego_mask is None
+                else self.ego_mask.astype(np.uint8)
+            ),
+        }
+        names = [k for k in raw["image"] if k not in ("cur", "stereo")]
+        if names:
+            out["frames"] = {k: raw["image"][k] for k in names}
+            out["T_src_tgt"] = {k: raw["T_src_tgt"][k] for k in names}
+        if self.motion_masks is not None:
+            masks = self.motion_masks[s].get(int(raw["frame"]))
+            out["motion_mask"] = np.any(np.stack([masks[k] for k in names]), 0).astype(np.uint8)
+        if self.eval_maps is not None:
+            frame = int(raw["frame"])
+            for key, (folder, scale) in self.eval_maps.items():
+                if key == "gt" and "depth" in raw:  # readers that load their ground truth
+                    out["eval/gt"] = np.asarray(raw["depth"], np.float32)
+                elif folder:
+                    out[f"eval/{key}"] = self._map(seq, folder, frame, scale)
+                else:
+                    out[f"eval/{key}"] = np.zeros(image.shape[:2], np.float32)
+            out["eval/image"] = image
+            out["name"] = f"{seq.sequence}/{frame:06d}"
+        return out
+
+
+def read_depth_map(path: pathlib.Path, scale: float) -> np.ndarray:
+    """A uint16 depth PNG as float32 metres (``value / scale``; 0 = none)."""
+    if not path.is_file():
+        raise Jaxvision3dError(f"depth map not found: {path}")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+        raise Jaxvision3dError(f"{path}: expected a single-channel uint16 PNG")
+    return raw.astype(np.float32) / np.float32(scale)
+
+
+@dataclasses.dataclass(frozen=True, repr=False)
+class RandomSequenceMirror(T.Transform):
+    """:func:`transforms.mirror` (poses conjugated) with probability ``prob``; for a Mei camera
+    the tangential ``p2`` (``dist[4]``) changes sign, as the mirrored lens requires."""
+
+    prob: float = 0.5
+    model: str = "pinhole"
+
+    random = True
+
+    def apply(self, sample, rng):
+        if rng.random() >= self.prob:
+            return dict(sample)
+        out = T.mirror(sample)
+        if self.model == "mei":
+            out["dist"] = sample["dist"] * np.array([1, 1, 1, 1, -1], np.float32)
+        elif self.model == "kb":
+            pass  # radially symmetric: unchanged
+        return out
+
+
+def make_transforms(cfg, *, train: bool) -> T.Compose:
+    h, w = cfg.data.input_size
+    steps: list = [T.ConvertToFloat()]
+    if train and cfg.data.warp_affine:
+        steps.append(T.RandomWarpAffine(width=w, height=h))
+    else:
+        steps.append(T.Resize(h, w, fit="stretch"))
+    if train and cfg.data.mirror:
+        steps.append(RandomSequenceMirror(0.5, cfg.data.camera_model))
+    steps.append(T.KeepOriginal())  # photometric targets: /255, no colour augmentation
+    if train and cfg.data.photometric:
+        steps.append(T.RandomColorJitter())
+    steps.append(T.Normalize())
+    return T.Compose(steps)
+
+
+def load_ego_mask(cfg, seq, size: tuple[int, int]) -> np.ndarray | None:
+    """The configured ego-vehicle mask at ``size`` (H, W) of the data set's images, or None."""
+    from jaxvision3d.data import kitti360
+
+    path = cfg.data.ego_mask
+    if path == "auto":
+        path = seq.root / "calibration" / f"ego_mask_image_{int(cfg.data.image[-1]):02d}.png"
+        if not path.is_file():
+            return None
+    if not path or cfg.data.kind == "kitti360":  # KITTI-360 drives load it themselves
+        return None
+    mask = kitti360.read_mask(path)
+    if mask.shape != tuple(size):
+        mask = cv2.resize(mask.astype(np.uint8), size[::-1], interpolation=cv2.INTER_NEAREST) > 0
+    return mask
+
+
+def motion_mask_caches(cfg, sequences) -> list | None:
+    """One cached epipolar flow mask per sequence (computed on first use), or None when off."""
+    if not cfg.loss.motion_mask:
+        return None
+    from jaxvision3d.data import flow_masks
+
+    caches = []
+    for seq in sequences:
+        width = seq[0]["image"]["cur"].shape[1]
+        caches.append(
+            flow_masks.precompute_motion_masks(
+                seq,
+                pathlib.Path(cfg.data.cache_dir) / "motion_masks",
+                method=cfg.loss.flow_method,
+                threshold=flow_masks.scaled_threshold(cfg.loss.flow_threshold, width),
+            )
+        )
+    return caches
+
+
+def frame_dataset(cfg, split: str) -> FrameDataset:
+    """The training (``"train"``: with sources and motion masks) or validation (``"val"``: with
+    the ground-truth and VO maps) frames."""
+    seqs = open_sequences(cfg, split)
+    size = seqs[0][0]["image"]["cur"].shape[:2]
+    train = split == "train"
+    return FrameDataset(
+        seqs,
+        cams=[sequence_camera(cfg, s) for s in seqs],
+        ego_mask=load_ego_mask(cfg, seqs[0], size),
+        motion_masks=motion_mask_caches(cfg, seqs) if train else None,
+        eval_maps=None if train else eval_maps(cfg),
+        every=1 if train else cfg.eval.every,
+    )
+
+
+def train_dataset(cfg) -> FrameDataset:
+    return frame_dataset(cfg, "train")
+
+
+def eval_dataset(cfg) -> FrameDataset:
+    return frame_dataset(cfg, "val")
+
+
+def eval_maps(cfg) -> dict:
+    """``{name: (folder, png value per metre)}`` of the evaluation maps."""
+    maps = {"gt": (cfg.data.depth_folder, 256.0), "vo": (cfg.data.vo_folder, cfg.data.vo_scale)}
+    if cfg.data.distance_folder:
+        maps["gt_radial"] = (cfg.data.distance_folder, 256.0)
+    return maps
+
+
+def device_batch(batch: dict) -> dict:
+    """The arrays the train step takes (sources stacked along axis 1 in sorted name order)."""
+    names = sorted(batch["frames"])
+    mask = np.asarray(batch["valid_mask"], np.float32)
+    if "motion_mask" in batch:
+        mask = mask * (1.0 - np.asarray(batch["motion_mask"], np.float32))
+    return {
+        "image": np.asarray(batch["image"], np.float32),
+        "target": np.asarray(batch["original_image"], np.float32),
+        "sources": np.stack([batch["original_frames"][k] for k in names], 1).astype(np.float32),
+        "T_src_tgt": np.stack([batch["T_src_tgt"][k] for k in names], 1).astype(np.float32),
+        "K": np.asarray(batch["K"], np.float32),
+        "dist": np.asarray(batch["dist"], np.float32),
+        "mask": mask,
+    }
+
+
+# =================================================================================================
+# Model and losses
+# =================================================================================================
+def make_model(cfg, *, student: bool = False) -> fsnet.FSNet:
+    m = cfg.model
+    return fsnet.FSNet(
+        encoder=functools.partial(ENCODERS[m.encoder], width=m.width),
+        num_ch_dec=tuple(m.num_ch_dec),
+        scales=tuple(m.scales),
+        head=m.head,
+        num_bins=m.num_bins,
+        d_min=m.d_min,
+        d_max=m.d_max,
+        base_fx=m.base_fx or None,
+        uncertainty=student,
+    )
+
+
+def batch_camera(model: str, K: jax.Array, dist: jax.Array) -> cameras.Camera:
+    """A camera pytree from ``K (..., 3, 3)`` and ``dist (..., 5)`` (leaves of shape ``...``)."""
+    K, dist = jnp.asarray(K), jnp.asarray(dist)
+    fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
+    if model == "pinhole":
+        return cameras.Pinhole(fx=fx, fy=fy, cx=cx, cy=cy)
+    if model == "mei":  # dist = xi, k1, k2, p1, p2
+        xi, k1, k2, p1, p2 = (dist[..., i] for i in range(5))
+        return cameras.MeiUnified(fx=fx, fy=fy, cx=cx, cy=cy, xi=xi, k1=k1, k2=k2, p1=p1, p2=p2)
+    if model == "kb":  # dist = k1, k2, k3, k4, unused
+        k1, k2, k3, k4 = (dist[..., i] for i in range(4))
+        return cameras.KannalaBrandt(fx=fx, fy=fy, cx=cx, cy=cy, k1=k1, k2=k2, k3=k3, k4=k4)
+    raise Jaxvision3dError(f"unknown camera_model {model!r}: pinhole, mei or kb")
+
+
+def make_loss_fn(cfg, model, *, student: bool):
+    def loss_fn(params, batch_stats, batch, key):
+        out, updates = model.apply(
+            {"params": params, "batch_stats": batch_stats},
+            batch["image"],
+            batch["K"][:, 0, 0],
+            train=True,
+            mutable=["batch_stats"],
+        )
+        cam = batch_camera(cfg.data.camera_model, batch["K"], batch["dist"])
+        S = batch["sources"].shape[1]
+        loss, terms = photometric.photometric_loss(
+            batch["target"],
+            [batch["sources"][:, s] for s in range(S)],
+            out["depth"],
+            cam,
+            [batch["T_src_tgt"][:, s] for s in range(S)],
+            depth_type=cfg.model.depth_type,
+            mask=batch["mask"],
+            overlap_penalty=cfg.loss.overlap_penalty or None,
+            automask=cfg.loss.automask,
+            key=key,
+            smoothness_weight=cfg.loss.smoothness_weight,
+        )
+        terms = {k: v for k, v in terms.items() if "/" not in k and k != "total"}
+        if student:
+            d_loss, d_terms = distill.distillation_loss(
+                out["depth"],
+                batch["teacher_depth"],
+                out["uncertainty"],
+                space=cfg.loss.distill_space,
+                weight=cfg.loss.distill_weight,
+                mask=batch["mask"],
+            )
+            loss = loss + d_loss
+            terms["distill"] = d_terms["distill"]
+            terms["sigma_mean"] = d_terms["sigma_mean"]
+        return loss, (terms, updates["batch_stats"])
+
+    return loss_fn
+
+
+def make_depth_fn(model):
+    """``depth_fn(variables, image, fx) -> {scale: (B, h, w)}`` (inference mode), jitted."""
+
+    @jax.jit
+    def depth_fn(variables, image, fx):
+        return model.apply(variables, image, fx, train=False)["depth"]
+
+    return depth_fn
+
+
+# =================================================================================================
+# Training stages
+# =================================================================================================
+def _init_variables(cfg, model, batch: dict, key: jax.Array):
+    variables = model.init(key, batch["image"], batch["K"][:, 0, 0], train=False)
+    if cfg.model.pretrained:
+        variables = resnet.load_pretrained(variables, cfg.model.pretrained, root=("encoder",))
+    return variables
+
+
+def train_stage(cfg, stage: str, workdir: pathlib.Path, *, teacher=None) -> dict:
+    """Trains the teacher (``stage="teacher"``) or the student (``teacher`` = its variables).
+
+    Returns the trained ``{"params", "batch_stats"}``; the stage's folder holds its checkpoints,
+    metrics and TensorBoard events, and a rerun resumes from the latest checkpoint.
+    """
+    student = stage == "student"
+    dataset = train_dataset(cfg)
+    loader = loader_lib.Loader(
+        dataset,
+        batch_size=cfg.data.batch_size,
+        transform=make_transforms(cfg, train=True),
+        seed=cfg.seed + (7 if student else 0),
+        shuffle=True,
+        drop_last=True,
+        max_objects=0,
+        num_workers=cfg.data.num_workers,
+    )
+    steps_per_epoch = len(loader)
+    if steps_per_epoch == 0:
+        raise Jaxvision3dError(
+            f"{len(dataset)} training frames are fewer than one batch of {cfg.data.batch_size}"
+        )
+    num_steps = cfg.train.student_steps if student else cfg.train.teacher_steps
+    num_steps = num_steps or cfg.train.epochs * steps_per_epoch
+
+    convert = device_batch
+    if student:
+        if teacher is None:
+            raise Jaxvision3dError("the student stage needs the trained teacher")
+        teacher_fn = make_depth_fn(make_model(cfg))
+
+        def convert(batch):
+            b = device_batch(batch)
+            b["teacher_depth"] = teacher_fn(teacher, b["image"], b["K"][:, 0, 0])
+            return b
+
+    model = make_model(cfg, student=student)
+    key = jax.random.key(cfg.seed + (1 if student else 0))
+    sample = device_batch(loader.get_batch(0, 0))
+    variables = _init_variables(cfg, model, sample, jax.random.fold_in(key, 1))
+    tx, schedule = optimizers.make_optimizer(cfg.optim, steps_per_epoch=steps_per_epoch)
+    state = state_lib.create_train_state(variables, tx)
+    step_fn = jax.jit(
+        loop.make_train_step(make_loss_fn(cfg, model, student=student), tx, lr_schedule=schedule),
+        donate_argnums=(0,),
+    )
+    state = loop.fit(
+        state,
+        step_fn,
+        batch_fn=common.StepBatches(loader, convert),
+        num_steps=num_steps,
+        key=jax.random.fold_in(key, 2),
+        workdir=workdir,
+        ckpt_every=cfg.train.ckpt_every,
+        log_every=cfg.train.log_every,
+        config=cfg.to_dict(),
+        examples_per_step=cfg.data.batch_size,
+        extra_fn=lambda step: {
+            "loader": {"epoch": step // steps_per_epoch, "batch": step % steps_per_epoch}
+        },
+        max_consecutive_nonfinite=50,
+    )
+    loader.close()
+    return {"params": state.params, "batch_stats": state.batch_stats}
+
+
+def restore_stage(cfg, stage: str, workdir: pathlib.Path) -> dict:
+    """The trained variables of a finished stage from its latest checkpoint."""
+    ckpt_dir = workdir / "ckpt"
+    if not ckpt_dir.is_dir():
+        raise Jaxvision3dError(
+            f"no {stage} checkpoint in {ckpt_dir}: run --config.stage={stage} (or all) first"
+        )
+    dataset = eval_dataset(cfg)
+    transform = make_transforms(cfg, train=False)
+    sample = loader_lib.collate([transform(dataset[0])], max_objects=0)
+    model = make_model(cfg, student=stage == "student")
+    variables = model.init(
+        jax.random.key(0),
+        jnp.asarray(sample["image"], jnp.float32),
+        jnp.asarray(sample["K"][:, 0, 0], jnp.float32),
+        train=False,
+    )
+    tx, _ = optimizers.make_optimizer(cfg.optim, steps_per_epoch=1)
+    target = state_lib.create_train_state(variables, tx)
+    manager = checkpoint.CheckpointManager(ckpt_dir)
+    try:
+        restored = manager.restore_latest(target)
+    finally:
+        manager.close()
+    if restored is None:
+        raise Jaxvision3dError(f"no {stage} checkpoint in {ckpt_dir}")
+    state, _ = restored
+    return {"params": state.params, "batch_stats": state.batch_stats}
+
+
+# =================================================================================================
+# Evaluation
+# =================================================================================================
+def to_eval_depth(cfg, pred: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """The network's depth as z-depth (fisheye networks predict radial distance)."""
+    if cfg.model.depth_type == "z":
+        return pred
+    H, W = pred.shape
+    cam = batch_camera(cfg.data.camera_model, K, dist)
+    rays, valid = cam.unproject(cameras.pixel_grid(H, W))
+    z = np.asarray(rays[..., 2]) * pred
+    return np.where(np.asarray(valid) & (z > 0), z, 0.0).astype(np.float32)
+
+
+def _evaluator(cfg) -> depth_eval.DepthEvaluator:
+    return depth_eval.DepthEvaluator(
+        protocol="eigen",
+        median_scaling=True,
+        min_depth=cfg.eval.min_depth,
+        max_depth=cfg.eval.max_depth,
+        crop=cfg.eval.crop or None,
+        interpolate=False,
+    )
+
+
+def evaluate(cfg, model, variables, workdir: pathlib.Path, *, figures_dir: pathlib.Path) -> dict:
+    """Eigen-protocol depth errors on the validation frames, full scale and median-scaled, with
+    the post-optimisation variants of :data:`POST_OPT_VARIANTS` (when VO depth is present)."""
+    dataset = eval_dataset(cfg)
+    transform = make_transforms(cfg, train=False)
+    depth_fn = make_depth_fn(model)
+    evals = {"": _evaluator(cfg)}
+    if cfg.data.distance_folder:
+        evals["radial"] = _evaluator(cfg)
+    if cfg.eval.post_opt:
+        evals.update({name: _evaluator(cfg) for name in POST_OPT_VARIANTS})
+    n_rows, n_cols = cfg.eval.slic_grid
+    post_ms = []
+    bs = cfg.eval.batch_size
+    shown = 0
+    for start in range(0, len(dataset), bs):
+        raw = [dataset[i] for i in range(start, min(start + bs, len(dataset)))]
+        samples = [transform(s) for s in raw]
+        samples += [samples[-1]] * (bs - len(samples))  # static shapes: one compile
+        batch = loader_lib.collate(samples, max_objects=0)
+        depth = depth_fn(
+            variables,
+            jnp.asarray(batch["image"], jnp.float32),
+            jnp.asarray(batch["K"][:, 0, 0], jnp.float32),
+        )
+        depth = np.asarray(jax.device_get(depth["0"]))
+        for j, s in enumerate(raw):
+            gt, vo, image = s["eval/gt"], s["eval/vo"], s["eval/image"]
+            pred = depth[j]
+            if pred.shape != gt.shape:  # back to the native resolution
+                pred = cv2.resize(pred, gt.shape[::-1], interpolation=cv2.INTER_LINEAR)
+            valid = s["valid_mask"] > 0
+            if "eval/gt_radial" in s:  # the network's own output: distance along the ray
+                gt_r = np.where(valid, s["eval/gt_radial"], 0.0)
+                evals["radial"].add(gt_r, np.maximum(pred, 1e-3), name=s["name"])
+            pred = to_eval_depth(cfg, pred, np.asarray(s["K"], np.float64), s["dist"])
+            gt = np.where(valid, gt, 0.0)
+            pred = np.maximum(pred, 1e-3)
+            evals[""].add(gt, pred, name=s["name"])
+            corrected = {}
+            if cfg.eval.post_opt and np.any(vo > 0):
+                for name, overrides in POST_OPT_VARIANTS.items():
+                    kwargs = dict(
+                        lambda0=cfg.eval.lambda0,
+                        lambda1=cfg.eval.lambda1,
+                        lambda2=cfg.eval.lambda2,
+                        n_rows=n_rows,
+                        n_cols=n_cols,
+                        num_iters=cfg.eval.slic_iters,
+                    )
+                    kwargs.update(overrides)
+                    t0 = time.perf_counter()
+                    res = post_opt.post_optimize(pred, image, vo, **kwargs)
+                    out = np.asarray(jax.device_get(res.depth))
+                    if name == "post_opt":
+                        post_ms.append(1e3 * (time.perf_counter() - t0))
+                    corrected[name] = out
+                    evals[name].add(gt, np.maximum(out, 1e-3), name=s["name"])
+            if shown < cfg.eval.num_figures:
+                draw_figure(cfg, s, pred, corrected.get("post_opt"), figures_dir)
+                shown += 1
+    metrics: dict[str, float] = {}
+    for prefix, ev in evals.items():
+        if not ev.per_image:
+            continue
+        res = ev.result()
+        for k, v in res.items():
+            if k.startswith("depth/"):
+                metrics[f"{prefix}/{k[6:]}" if prefix else k] = float(v)
+    if post_ms:
+        # The first call compiles; report the steady state.
+        metrics["post_opt/ms_per_image"] = float(np.median(post_ms[1:] or post_ms))
+    (workdir / "depth_eval.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    return metrics
+
+
+def draw_figure(cfg, sample: dict, pred: np.ndarray, corrected, out: pathlib.Path) -> None:
+    """Input | prediction | ground truth | abs-rel error (| post-optimised), and a bird's-eye
+    view of the predicted (image colours) and ground-truth (red) point clouds."""
+    image = sample["eval/image"].astype(np.uint8)
+    gt = np.where(sample["valid_mask"] > 0, sample["eval/gt"], 0.0)
+    max_d = cfg.eval.max_depth
+    err = np.where(gt > 0, np.abs(pred - gt) / np.maximum(gt, 1e-3), 0.0)
+    err_rgb = cv2.cvtColor(
+        cv2.applyColorMap((np.clip(err / 0.3, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_INFERNO),
+        cv2.COLOR_BGR2RGB,
+    )
+    err_rgb[gt <= 0] = 0
+    panels = [
+        ("input", image),
+        ("prediction", viz.colorize_depth(pred, max_depth=max_d)),
+        ("ground truth", viz.colorize_depth(gt, max_depth=max_d)),
+        ("abs rel error 0..0.3", err_rgb),
+    ]
+    if corrected is not None:
+        panels.append(("post-optimised", viz.colorize_depth(corrected, max_depth=max_d)))
+    scale = max(1, int(round(320 / image.shape[1])))  # readable at small resolutions
+    labelled = []
+    for label, panel in panels:
+        panel = np.ascontiguousarray(
+            cv2.resize(panel, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        )
+        cv2.putText(
+            panel, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
+        )
+        labelled.append(panel)
+    strip = np.concatenate(labelled, 0)
+    name = sample["name"].replace("/", "_")
+    cv2.imwrite(str(out / f"{name}_depth.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+
+    K = np.asarray(sample["K"], np.float64)
+    H, W = pred.shape
+    cam = batch_camera(cfg.data.camera_model, K, sample["dist"])
+    grid = cameras.pixel_grid(H, W)
+    clouds = []
+    for d in (gt, pred):
+        pts, ok = cam.backproject(grid, jnp.asarray(d, jnp.float32))
+        ok = np.asarray(ok) & (d > 0) & (d < max_d)
+        clouds.append((np.asarray(pts)[ok], image[ok]))
+    # The prediction in the image's colours, the ground truth on top in red.
+    bev = viz.bev_point_clouds(
+        [clouds[1][0], clouds[0][0]],
+        colors=[clouds[1][1], (220, 30, 30)],
+        x_range=(-25, 25),
+        z_range=(0, 60),
+        resolution=0.1,
+    )
+    cv2.imwrite(str(out / f"{name}_bev.png"), cv2.cvtColor(bev, cv2.COLOR_RGB2BGR))
+
+
+# =================================================================================================
+# Train and evaluate
+# =================================================================================================
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
+    cfg = config
+    if cfg.stage not in STAGES:
+        raise Jaxvision3dError(f"unknown stage {cfg.stage!r}: one of {STAGES}")
+    wd = pathlib.Path(workdir)
+    dirs = common.workdir_layout(wd)
+    common.write_config(cfg, wd)
+    t_start = time.perf_counter()
+    metrics: dict = {}
+    teacher_dir, student_dir = wd / "teacher", wd / "student"
+    teacher = student = None
+    if cfg.stage in ("all", "teacher"):
+        t0 = time.perf_counter()
+        teacher = train_stage(cfg, "teacher", teacher_dir)
+        metrics["teacher/wall_s"] = time.perf_counter() - t0
+    if cfg.stage in ("all", "student"):
+        teacher = teacher or restore_stage(cfg, "teacher", teacher_dir)
+        t0 = time.perf_counter()
+        student = train_stage(cfg, "student", student_dir, teacher=teacher)
+        metrics["student/wall_s"] = time.perf_counter() - t0
+    if cfg.stage in ("all", "eval"):
+        which = cfg.eval.model
+        if which not in ("student", "teacher"):
+            raise Jaxvision3dError(f"eval.model must be student or teacher, got {which!r}")
+        variables = student if which == "student" else teacher
+        if variables is None:
+            folder = student_dir if which == "student" else teacher_dir
+            variables = restore_stage(cfg, which, folder)
+        model = make_model(cfg, student=which == "student")
+        metrics.update(evaluate(cfg, model, variables, wd, figures_dir=dirs["figures"]))
+        metrics["eval/model"] = which
+    metrics["wall_s"] = time.perf_counter() - t_start
+    common.write_metrics(metrics, wd)
+    return metrics
+
+
+if __name__ == "__main__":
+    common.main(__file__, train_and_evaluate)
