@@ -554,9 +554,11 @@ def test_fisheye_sequence_geometry(tmp_path):
     distance = S.read_depth_png(tmp_path / "sequences" / "00" / "distance_2" / "000000.png")
     scene = S.sequence_scene(0, seed=1, rig=rig, num_frames=2)
     view = S.render_view(scene, rig)
-    np.testing.assert_allclose(
-        distance[view.distance < 255], view.distance[view.distance < 255], atol=1 / 512 + 1e-6
-    )
+    # The ego car's body (painted at the image bottom) has no distance: compare elsewhere.
+    body = S.ego_vehicle_region(rig)
+    ok = (view.distance < 255) & ~body
+    np.testing.assert_allclose(distance[ok], view.distance[ok], atol=1 / 512 + 1e-6)
+    assert body.any() and not distance[body].any()
     with jax.enable_x64(True):
         mei = rig.camera()
         grid = cameras.pixel_grid(64, 64, dtype=jnp.float64)

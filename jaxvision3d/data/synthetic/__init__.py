@@ -13,7 +13,7 @@ Command line::
         [--height H --width W --camera PRESET --workers K --val-fraction F --no-velodyne]
     python -m jaxvision3d.data.synthetic sequence --out DIR --num-frames N --seed S \\
         [--height H --width W --camera PRESET --workers K --num-sequences Q --fps R \\
-         --vo-points P --vo-noise E]
+         --vo-points P --vo-noise E --crossing --no-ego-mask]
     python -m jaxvision3d.data.synthetic multi    --out DIR --num-frames N --seed S \\
         [--height H --width W --workers K --no-depth]
 
@@ -21,7 +21,15 @@ Presets (``--camera``): ``kitti`` (default), ``nuscenes_front``, ``wide``, ``kit
 (sequences only); ``--height``/``--width`` scale them (one alone keeps the aspect ratio). The
 output is a deterministic function of the seed, whatever the number of workers. Object frames
 are independent scenes (each with its own lighting); a sequence is one scene with one lighting,
-an ego car driving its lane and road users moving on their own.
+an ego car driving its lane and road users moving on their own: along the road, and with
+``--crossing`` (``crossing=True``) also across it (cars changing lanes, pedestrians and cyclists
+crossing the road), so that some independent motion leaves the epipolar lines of the ego motion
+(what epipolar motion masks detect). Fisheye sequences (``kitti360_fisheye``) show the ego car's
+body at the image bottom like KITTI-360's: painted the same in every frame, with depth 0, and
+masked in ``DIR/calibration/ego_mask_image_02.png`` / ``ego_mask_image_03.png`` (uint8, 255 =
+usable pixel, 0 = ego vehicle or outside the image circle; read by
+:func:`jaxvision3d.data.kitti360.read_mask`; ``--no-ego-mask`` / ``ego_mask=False`` leaves both
+out).
 
 ``multi`` writes a collection of small datasets for joint-dataset, camera-aware training
 (thesis chapter 4), each with its own camera preset and labelled classes, in the unified JSON
@@ -42,6 +50,7 @@ Python::
     from jaxvision3d.data import synthetic
     rig = synthetic.camera_preset("kitti", height=192, width=640)
     synthetic.write_object_dataset("/tmp/kitti_syn", num_frames=100, seed=0, rig=rig)
+    synthetic.write_sequence_dataset("/tmp/odo_syn", num_frames=50, rig=rig, crossing=True)
     frame = synthetic.render_object_frame(0, seed=0, rig=rig)  # the same frame, in memory
     synthetic.write_multi_dataset("/tmp/multi_syn", num_frames=50, seed=0, height=96, width=320)
     datasets = synthetic.read_multi_dataset("/tmp/multi_syn")  # {name: UnifiedDataset}
@@ -66,6 +75,7 @@ from jaxvision3d.data.synthetic.rig import PRESETS, CameraRig, camera_preset
 from jaxvision3d.data.synthetic.scene import (
     CLASS_DIMS,
     CLASSES,
+    LateralMotion,
     Lighting,
     Scene,
     generate_scene,
@@ -78,8 +88,11 @@ from jaxvision3d.data.synthetic.writers import (
     calib_object_text,
     calib_odometry_text,
     depth_to_png16,
+    ego_mask,
+    ego_vehicle_region,
     format_label_lines,
     object_scene,
+    paint_ego_vehicle,
     read_depth_png,
     render_object_frame,
     sequence_scene,
@@ -102,6 +115,7 @@ __all__ = [
     "TR_IMU_TO_VELO",
     "TR_VELO_TO_CAM",
     "CameraRig",
+    "LateralMotion",
     "Lighting",
     "MultiDatasetSpec",
     "ObjectFrame",
@@ -113,12 +127,15 @@ __all__ = [
     "camera_preset",
     "dataset_seed",
     "depth_to_png16",
+    "ego_mask",
+    "ego_vehicle_region",
     "format_label_lines",
     "generate_scene",
     "multi_rigs",
     "object_labels",
     "object_parts",
     "object_scene",
+    "paint_ego_vehicle",
     "read_depth_png",
     "read_multi_dataset",
     "render_object_frame",

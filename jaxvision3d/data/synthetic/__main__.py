@@ -6,6 +6,8 @@ See :mod:`jaxvision3d.data.synthetic` for the layouts. Examples::
         --height 288 --width 1280
     python -m jaxvision3d.data.synthetic sequence --out data/odometry_syn --num-frames 300 \\
         --num-sequences 2 --height 192 --width 640
+    python -m jaxvision3d.data.synthetic sequence --out data/fisheye_syn --num-frames 100 \\
+        --camera kitti360_fisheye --height 352 --width 352 --crossing
     python -m jaxvision3d.data.synthetic multi --out data/multi_syn --num-frames 100 --seed 0 \\
         --height 192 --width 640
 """
@@ -109,6 +111,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.05,
         help="multiplicative log-normal noise of the VO depths",
     )
+    g.add_argument(
+        "--crossing",
+        action="store_true",
+        help="also road users moving across the road (lane changes, crossing pedestrians and "
+        "cyclists), whose flow leaves the epipolar lines",
+    )
+    g.add_argument(
+        "--no-ego-mask",
+        action="store_true",
+        help="fisheye: no ego-vehicle body in the images and no calibration/ego_mask_image_0X.png",
+    )
     g = parser.add_argument_group("multi")
     g.add_argument("--no-depth", action="store_true", help="do not write depth/*.png")
     return parser
@@ -163,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
             vo_points=args.vo_points,
             vo_noise=args.vo_noise,
             workers=args.workers,
+            crossing=args.crossing,
+            ego_mask=not args.no_ego_mask,
         )
     elapsed = time.perf_counter() - start
     print(

@@ -10,7 +10,11 @@ axis-aligned boxes in their object frame (KITTI's: x' along the length, pointing
 y' down with the ground at ``y' = 0``, z' along the width); their label box
 ``[x, y, z, h, w, l, ry]`` is the tight bounding box of the parts. Sizes are drawn around KITTI's
 class statistics. They move along the road with constant speed (per lane, so they never collide)
-or stand still (parked cars, cars in parking lots with any yaw, standing pedestrians).
+or stand still (parked cars, cars in parking lots with any yaw, standing pedestrians). With
+``crossing=True`` some of them also move across the road (:class:`LateralMotion`): cars change
+lanes (a smooth sideways displacement of one lane width over 3-6 s, the heading following the
+motion) and extra pedestrians and cyclists cross the road from kerb to kerb at 1-2.5 m/s, so that
+their motion is not parallel to the ego's (their optical flow leaves the epipolar lines).
 
 Structures (buildings, walls, poles with signs, trees, far skyline) are static oriented boxes.
 """
@@ -28,6 +32,7 @@ __all__ = [
     "CLASSES",
     "CLASS_DIMS",
     "EgoPath",
+    "LateralMotion",
     "Lighting",
     "Primitives",
     "Scene",
@@ -299,6 +304,80 @@ class EgoPath:
 
 
 # =====================================================================================
+# Motion across the road
+# =====================================================================================
+@dataclasses.dataclass(frozen=True)
+class LateralMotion:
+    """Smooth sideways displacements of the objects in road coordinates (lane changes, crossings).
+
+    Object ``o`` is displaced across the road by ``offset[o] * f(x)``, ``x = (t - start[o]) /
+    length[o]`` clipped to ``[0, 1]``, where ``f`` rises from 0 to 1 with the lateral speed
+    ``offset / ((1 - ease) length)`` times a smooth trapezoid: a half cosine from 0 to 1 over the
+    first ``ease`` fraction of ``length``, constant, and a half cosine back to 0 over the last
+    (``ease = 0.5``: a single cosine bell, a lane change). Position and speed are continuous.
+
+    Attributes:
+      start: ``(O,)`` seconds when the sideways motion starts.
+      length: ``(O,)`` seconds it lasts (> 0).
+      ease: ``(O,)`` fraction of ``length`` spent accelerating (and decelerating), in (0, 0.5].
+      offset: ``(O,)`` total displacement along ``d``, metres (0: the object does not move
+        sideways).
+      steer: ``(O,)`` bool: the yaw follows the direction of motion (cars changing lanes; the
+        heading is that of the world velocity ``v (1 - kappa d) t + d' n``); otherwise the yaw
+        stays ``obj_yaw`` relative to the road (pedestrians facing across it).
+    """
+
+    start: np.ndarray
+    length: np.ndarray
+    ease: np.ndarray
+    offset: np.ndarray
+    steer: np.ndarray
+
+    @staticmethod
+    def none(n: int) -> LateralMotion:
+        """No sideways motion for ``n`` objects."""
+        return LateralMotion(
+            np.zeros(n), np.ones(n), np.full(n, 0.5), np.zeros(n), np.zeros(n, bool)
+        )
+
+    def select(self, idx) -> LateralMotion:
+        return LateralMotion(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+
+    @staticmethod
+    def concatenate(items: list[LateralMotion]) -> LateralMotion:
+        return LateralMotion(
+            *(
+                np.concatenate([getattr(m, f.name) for m in items])
+                for f in dataclasses.fields(LateralMotion)
+            )
+        )
+
+    def _profile(self, t):
+        """``(f, df/dt)`` at times ``t`` (broadcast against the objects)."""
+        t = np.asarray(t, np.float64)
+        e = self.ease
+        x = np.clip((t - self.start) / self.length, 0.0, 1.0)
+        y = np.minimum(x, 1.0 - x)  # distance to the nearer end, in units of length
+        rise = y < e
+        yr = np.where(rise, y, 0.0) / e
+        # Integral of the speed profile from the nearer end, and the profile itself.
+        part = np.where(rise, y / 2 - e / (2 * np.pi) * np.sin(np.pi * yr), y - e / 2)
+        speed = np.where(rise, 0.5 * (1.0 - np.cos(np.pi * yr)), 1.0)
+        speed = np.where((x <= 0.0) | (x >= 1.0), 0.0, speed)
+        total = 1.0 - e
+        f = np.where(x <= 0.5, part, total - part) / total
+        return f, speed / (total * self.length)
+
+    def displacement(self, t) -> np.ndarray:
+        """``(O,)`` sideways displacement (metres along ``d``) at time ``t``."""
+        return self.offset * self._profile(t)[0]
+
+    def velocity(self, t) -> np.ndarray:
+        """``(O,)`` sideways speed ``d'`` (m/s) at time ``t``."""
+        return self.offset * self._profile(t)[1]
+
+
+# =====================================================================================
 # Scene
 # =====================================================================================
 @dataclasses.dataclass
@@ -353,6 +432,7 @@ class Scene:
       ego: the ego path (None for single frames: the camera stays at the identity).
       seed: seed of the texture tiles (one per data set, shared by its scenes).
       asphalt_tone: grey level of the road surface.
+      lateral: sideways motion of the objects (lane changes, crossings), None for none.
     """
 
     road: Road
@@ -369,6 +449,7 @@ class Scene:
     ego: EgoPath | None = None
     seed: int = 0
     asphalt_tone: float = 0.25
+    lateral: LateralMotion | None = None
 
     @property
     def num_objects(self) -> int:
@@ -377,12 +458,42 @@ class Scene:
     def class_names(self) -> np.ndarray:
         return np.asarray(CLASSES)[self.obj_class] if self.num_objects else np.zeros(0, str)
 
+    @property
+    def is_moving(self) -> np.ndarray:
+        """``(O,)`` bool: the object moves at some time (along or across the road)."""
+        moving = self.obj_v != 0
+        if self.lateral is not None:
+            moving = moving | (self.lateral.offset != 0)
+        return moving
+
+    def object_sd(self, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Road coordinates ``(s, d)`` ``(O,)`` of the objects' bottom centres at time ``t``."""
+        s = self.obj_s + self.obj_v * t
+        if self.lateral is None:
+            return s, self.obj_d
+        return s, self.obj_d + self.lateral.displacement(t)
+
     def object_poses(self, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Bottom centres ``(O, 3)`` (world, metres) and yaws ``ry`` ``(O,)`` at time ``t``."""
+        if self.lateral is not None:
+            return self._lateral_poses(t)
         s = self.obj_s + self.obj_v * t
         x, z = self.road.point(s, self.obj_d)
         y = np.full_like(x, self.mount_height)
         ry = self.road.ry(s) + self.obj_yaw
+        return np.stack([x, y, z], -1), ry
+
+    def _lateral_poses(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        lat = self.lateral
+        s, d = self.object_sd(t)
+        x, z = self.road.point(s, d)
+        y = np.full_like(x, self.mount_height)
+        # Heading of the world velocity v (1 - kappa d) t + d' n relative to the road tangent t.
+        along = self.obj_v * (1.0 - road_curvature(self.road, s) * d)
+        across = lat.velocity(t)
+        steer = lat.steer & (along != 0)
+        delta = np.arctan(np.divide(across, along, out=np.zeros_like(across), where=steer))
+        ry = self.road.ry(s) + self.obj_yaw + delta
         return np.stack([x, y, z], -1), ry
 
     def object_boxes(self, t: float = 0.0) -> np.ndarray:
@@ -432,6 +543,15 @@ class _Builder:
         self.structs.append((s, d, -(bottom + top) / 2, half, yaw, material, np.asarray(colour)))
 
 
+def road_curvature(road: Road, s) -> np.ndarray:
+    """Curvature ``dpsi/ds`` (1/m) of the road at ``s`` (that of its piecewise-linear heading)."""
+    s = np.asarray(s, np.float64)
+    slopes = np.diff(road.psi) / np.diff(road.s)
+    i = np.clip(np.searchsorted(road.s, s, side="right") - 1, 0, slopes.size - 1)
+    inside = (s >= road.s[0]) & (s <= road.s[-1])
+    return np.where(inside, slopes[i], 0.0)
+
+
 def _sagitta(road: Road, s0: float, s1: float) -> float:
     """Deviation (m) of a chord over ``[s0, s1]`` from the road: ``L^2 kappa / 8``."""
     ss = np.linspace(s0, s1, 9)
@@ -475,6 +595,7 @@ def generate_scene(
     cyclist_density: float = 1.0,
     shadows: bool = True,
     seed: int = 0,
+    crossing: bool = False,
 ) -> Scene:
     """Generates a world around the ego car.
 
@@ -491,6 +612,17 @@ def generate_scene(
       shadows: whether objects cast sun shadows on the ground.
       seed: seed of the texture tiles (give all scenes of a data set the same one; the tiles
         are cached per seed).
+      crossing: also move road users across the road (:class:`LateralMotion`): on roads with
+        several lanes per direction 40 % of the moving cars that pass 5-80 m ahead of the ego try
+        to change lanes there (into a gap that stays free of other road users and of the ego
+        until ``duration``), and
+        up to ``round((1.5 + duration / 6 s) * pedestrian_density)`` extra pedestrians (a
+        quarter of them cyclists when ``cyclist_density > 0``) cross from kerb to kerb at
+        1-1.8 m/s (cyclists 1.8-2.6 m/s), 8-40 m ahead of the ego at some time of the sequence,
+        where they meet neither the ego nor standing objects or structures; moving road users
+        that would run into them (at most 8 per crossing) are left out. The scene without
+        ``crossing`` is drawn first from ``rng``: its objects keep their order and values (but
+        for those left out), the crossing users are appended.
 
     Returns:
       The scene; its world frame is the ego's left camera at time 0.
@@ -701,10 +833,12 @@ def generate_scene(
         seed=rng.uniform(0, 1000, m),
         owner=np.full(m, -1, np.int64),
     )
-    return Scene(
+    lighting = sample_lighting(rng, shadows=shadows)
+    asphalt_tone = float(rng.uniform(0.2, 0.3))
+    scene = Scene(
         road=world_road,
         mount_height=float(mount_height),
-        lighting=sample_lighting(rng, shadows=shadows),
+        lighting=lighting,
         obj_class=obj_class,
         obj_dims=obj_dims,
         obj_s=obj_s,
@@ -715,7 +849,266 @@ def generate_scene(
         structures=structures,
         ego=ego_out,
         seed=int(seed),
-        asphalt_tone=float(rng.uniform(0.2, 0.3)),
+        asphalt_tone=asphalt_tone,
+    )
+    if crossing:
+        scene = _add_crossing(
+            scene, rng, ego, b.structs, duration, pedestrian_density, cyclist_density
+        )
+    return scene
+
+
+# =====================================================================================
+# Motion across the road
+# =====================================================================================
+_LANE_CHANGE_PROB = 0.4
+_MAX_REMOVED = 8  # moving road users a crossing may take out of the scene (see _add_crossing)
+_EGO_BODY = (-1.0, 2.4, 0.95)  # centre behind the camera along s, half length, half width (m)
+
+
+class _Traffic:
+    """The road users as road-aligned rectangles ``(s, d, half_s, half_d)`` over a time grid.
+
+    Conflicts are tested on these (in road coordinates, where lanes are straight): two users
+    conflict at a time when their rectangles, grown by total gaps ``margin_s`` along and
+    ``margin_d`` across the road, overlap. Crossing users are appended to the objects; removed
+    ones are ignored.
+    """
+
+    def __init__(self, scene: Scene, ego: EgoPath, times: np.ndarray, structs: list):
+        self.times = times
+        self.n_base = scene.num_objects
+        self.cls = scene.obj_class.copy()
+        self.dims = scene.obj_dims.copy()
+        self.s = scene.obj_s.copy()
+        self.d = scene.obj_d.copy()
+        self.v = scene.obj_v.copy()
+        self.yaw = scene.obj_yaw.copy()
+        self.lateral = LateralMotion.none(self.n_base)
+        self.removed = np.zeros(self.n_base, bool)
+        s_e = ego.s(times)
+        self.ego_s = s_e
+        k = 2 * np.pi / ego.weave_length
+        d_e = ego.d0 + ego.weave_amp * np.sin(k * s_e + ego.weave_phase)
+        cs, hs, hd = _EGO_BODY
+        self.ego = (s_e + cs, d_e, np.full_like(s_e, hs), np.full_like(s_e, hd))
+        # Static structures near the road (poles and signs on the kerbs), constant over time.
+        road = scene.road
+        limit = max(road.sidewalk_start(0), road.sidewalk_start(1)) + 1.0
+        near = [st for st in structs if abs(st[1]) < limit]
+        self.static = tuple(
+            np.array([f(st) for st in near], np.float64).reshape(-1, 1)
+            for f in (lambda st: st[0], lambda st: st[1], lambda st: st[3][0], lambda st: st[3][2])
+        )
+
+    @property
+    def count(self) -> int:
+        return int(self.cls.shape[0])
+
+    def movable(self) -> np.ndarray:
+        """``(O,)`` bool: users a crossing may remove (the generated ones that move)."""
+        base = np.arange(self.count) < self.n_base
+        return base & ((self.v != 0) | (self.lateral.offset != 0))
+
+    def add(self, cls: str, dims, s: float, d: float, yaw: float, motion: LateralMotion) -> None:
+        self.cls = np.append(self.cls, CLASSES.index(cls))
+        self.dims = np.concatenate([self.dims, np.asarray(dims, np.float64)[None]])
+        self.s, self.d = np.append(self.s, s), np.append(self.d, d)
+        self.v, self.yaw = np.append(self.v, 0.0), np.append(self.yaw, yaw)
+        self.lateral = LateralMotion.concatenate([self.lateral, motion])
+        self.removed = np.append(self.removed, False)
+
+    def set_motion(self, o: int, motion: LateralMotion) -> None:
+        for f in dataclasses.fields(LateralMotion):
+            getattr(self.lateral, f.name)[o] = getattr(motion, f.name)[0]
+
+    def footprints(self, idx, motion: LateralMotion | None = None) -> tuple:
+        """``(s, d, half_s, half_d)``, each ``(len(idx), T)``, of objects ``idx`` (with
+        ``motion``, one row per object, instead of their own sideways motion)."""
+        idx = np.asarray(idx, np.int64)
+        lat = self.lateral.select(idx) if motion is None else motion
+        lat = LateralMotion(*(getattr(lat, f.name)[:, None] for f in dataclasses.fields(lat)))
+        t = self.times[None, :]
+        v = self.v[idx][:, None]
+        s = self.s[idx][:, None] + v * t
+        d = self.d[idx][:, None] + lat.displacement(t)
+        vd = lat.velocity(t)
+        delta = np.arctan(np.divide(vd, v, out=np.zeros_like(vd), where=lat.steer & (v != 0)))
+        a = self.yaw[idx][:, None] + delta
+        w, l = self.dims[idx][:, 1:2], self.dims[idx][:, 2:3]
+        c, sn = np.abs(np.cos(a)), np.abs(np.sin(a))
+        return s, d, c * l / 2 + sn * w / 2, sn * l / 2 + c * w / 2
+
+    def near(self, rect: tuple, exclude: int = -1, reach: float = 8.0) -> np.ndarray:
+        """Objects (not removed) whose paths come within ``reach`` of ``rect``'s bounds."""
+        t0, t1 = self.times[0], self.times[-1]
+        a, b = self.s + self.v * t0, self.s + self.v * t1
+        off = self.lateral.offset
+        ok = (np.maximum(a, b) + reach > rect[0].min()) & (np.minimum(a, b) - reach < rect[0].max())
+        ok &= (self.d + np.maximum(off, 0.0) + reach > rect[1].min()) & (
+            self.d + np.minimum(off, 0.0) - reach < rect[1].max()
+        )
+        ok &= ~self.removed
+        if exclude >= 0:
+            ok[exclude] = False
+        return np.flatnonzero(ok)
+
+    def hits(self, rect: tuple, idx: np.ndarray, margin_s: float, margin_d: float):
+        """Conflicts of the rectangles ``rect`` (each ``(K, T)``) over time: ``(K, T)`` with the
+        ego, ``(K, T)`` with the structures and ``(K, M, T)`` with the objects ``idx``."""
+
+        def hit(r, o):
+            return (np.abs(r[0] - o[0]) < r[2] + o[2] + margin_s / 2) & (
+                np.abs(r[1] - o[1]) < r[3] + o[3] + margin_d / 2
+            )
+
+        ego = hit(rect, self.ego)
+        st = self.static
+        r3 = tuple(x[:, None] for x in rect)
+        static = hit(r3, st).any(1) if st[0].size else np.zeros_like(ego)
+        objs = (
+            hit(r3, self.footprints(idx))
+            if idx.size
+            else np.zeros(ego.shape[:1] + (0,) + ego.shape[1:], bool)
+        )
+        return ego, static, objs
+
+
+def _add_crossing(
+    scene: Scene,
+    rng: np.random.Generator,
+    ego: EgoPath,
+    structs: list,
+    duration: float,
+    pedestrian_density: float,
+    cyclist_density: float,
+) -> Scene:
+    """The scene with lane changes and kerb-to-kerb crossings (see :func:`generate_scene`)."""
+    road = scene.road
+    lw = road.lane_width
+    times = np.linspace(0.0, duration, max(2, int(np.ceil(duration / 0.05)) + 1))
+    tr = _Traffic(scene, ego, times, structs)
+    n = scene.num_objects
+
+    # --- lane changes into gaps that stay free ------------------------------------------------
+    is_car = np.isin(scene.obj_class, [CLASSES.index("Car"), CLASSES.index("Van")])
+    if road.lanes > 1:
+        for o in range(n):
+            v, d = float(scene.obj_v[o]), float(scene.obj_d[o])
+            if not (is_car[o] and abs(v) >= 2.0 and abs(d) < road.half_width):
+                continue
+            # Only cars the camera sees: half way through the change 5-80 m ahead of the ego.
+            ahead = scene.obj_s[o] + v * times - tr.ego_s
+            seen = np.flatnonzero((ahead > 5.0) & (ahead < 80.0))
+            if not seen.size or rng.random() >= _LANE_CHANGE_PROB:
+                continue
+            T = float(rng.uniform(3.0, 6.0))
+            t_start = float(times[seen[rng.integers(seen.size)]] - 0.5 * T)
+            lane = int(min(abs(d) // lw, road.lanes - 1))
+            targets = [k for k in (lane - 1, lane + 1) if 0 <= k < road.lanes]
+            for i in rng.permutation(len(targets)):
+                shift = float(np.sign(d) * (targets[i] - lane) * lw)
+                one = LateralMotion(
+                    np.array([t_start]),
+                    np.array([T]),
+                    np.array([0.5]),
+                    np.array([shift]),
+                    np.ones(1, bool),
+                )
+                old = tr.footprints([o])
+                new = tr.footprints([o], one)
+                others = tr.near(new, exclude=o)
+                # Only the conflicts the lane change creates (not those of the lane it leaves).
+                e1, s1, o1 = tr.hits(new, others, 4.0, 0.3)
+                e0, s0, o0 = tr.hits(old, others, 4.0, 0.3)
+                if not (np.any(e1 & ~e0) or np.any(s1 & ~s0) or np.any(o1 & ~o0)):
+                    tr.set_motion(o, one)
+                    break
+
+    # --- pedestrians and cyclists crossing from kerb to kerb ------------------------------------
+    want = max(1, round((1.5 + duration / 6.0) * pedestrian_density))
+    want = want if pedestrian_density > 0 else 0
+    tau = 0.6  # seconds to speed up (and to slow down)
+    fractions = np.linspace(0.1, 0.9, 9)  # of the crossing done at t_mid, tried at once
+    for _ in range(want):
+        cls = "Cyclist" if cyclist_density > 0 and rng.random() < 0.25 else "Pedestrian"
+        dims = sample_dims(rng, cls)
+        speed = rng.uniform(1.8, 2.6) if cls == "Cyclist" else rng.uniform(1.0, 1.8)
+        for _try in range(8):
+            side = int(rng.integers(2))
+            sign = 1.0 if side == 0 else -1.0
+            # From the kerb stones of one side to those of the other, waiting there before and
+            # after (facing across the road).
+            d0 = sign * (road.kerb_start(side) + 0.5 * road.sides[side].kerb)
+            d1 = -sign * (road.kerb_start(1 - side) + 0.5 * road.sides[1 - side].kerb)
+            T = abs(d1 - d0) / speed + tau
+            t_mid = rng.uniform(0.0, duration) if duration > 0 else 0.0
+            s_c = float(ego.s(t_mid)) + rng.uniform(8.0, 40.0)
+            yaw = -sign * 0.5 * np.pi + rng.normal(0.0, 0.05)
+            k = fractions.size
+            motion = LateralMotion(
+                t_mid - fractions * T,
+                np.full(k, T),
+                np.full(k, tau / T),
+                np.full(k, d1 - d0),
+                np.zeros(k, bool),
+            )
+            f = motion.displacement(times[:, None]).T  # (K, T)
+            rect = (
+                np.full_like(f, s_c),
+                d0 + f,
+                np.full_like(f, dims[1] / 2),
+                np.full_like(f, dims[2] / 2),
+            )
+            others = tr.near(rect)
+            e, st, ob = tr.hits(rect, others, 1.5, 0.6)
+            conflict = ob.any(-1)  # (K, M)
+            fixed = ~tr.movable()[others]
+            bad = e.any(-1) | st.any(-1) | conflict[:, fixed].any(-1)
+            cost = np.where(bad, np.inf, conflict.sum(-1))
+            best = int(np.argmin(cost))
+            if cost[best] <= _MAX_REMOVED:
+                tr.removed[others[conflict[best]]] = True
+                tr.add(cls, dims, s_c, d0, yaw, motion.select(slice(best, best + 1)))
+                break
+
+    # --- the scene: crossing users appended, removed users dropped ------------------------
+    m = tr.count - n
+    parts = [scene.parts]
+    if m:
+        rows = []
+        for k in range(m):
+            for centre, half, material, colour in object_parts(
+                CLASSES[tr.cls[n + k]], tr.dims[n + k], rng
+            ):
+                rows.append((n + k, centre, half, material, colour))
+        q = len(rows)
+        parts.append(
+            Primitives(
+                center=np.array([r[1] for r in rows], np.float64).reshape(q, 3),
+                half=np.array([r[2] for r in rows], np.float64).reshape(q, 3),
+                yaw=np.zeros(q),
+                material=np.array([r[3] for r in rows], np.int64).reshape(q),
+                colour=np.array([r[4] for r in rows], np.float64).reshape(q, 3),
+                seed=rng.uniform(0, 1000, q),
+                owner=np.array([r[0] for r in rows], np.int64).reshape(q),
+            )
+        )
+    parts = Primitives.concatenate(parts)
+    keep = ~tr.removed
+    new_index = np.cumsum(keep) - 1
+    parts = parts.select(keep[parts.owner])
+    parts.owner = new_index[parts.owner]
+    return dataclasses.replace(
+        scene,
+        obj_class=tr.cls[keep],
+        obj_dims=tr.dims[keep],
+        obj_s=tr.s[keep],
+        obj_d=tr.d[keep],
+        obj_v=tr.v[keep],
+        obj_yaw=tr.yaw[keep],
+        parts=parts,
+        lateral=tr.lateral.select(keep),
     )
 
 

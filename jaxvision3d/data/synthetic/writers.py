@@ -19,13 +19,27 @@ Odometry layout (``kind = "sequence"``), ``SS`` = sequence number::
     OUT/sequences/SS/vo_depth_2/NNNNNN.png  sparse "visual odometry" depth, same encoding
     OUT/poses/SS.txt                   T_world_cam0 per frame, 12 numbers (3x4 row-major)
 
-For a fisheye rig (``kitti360_fisheye``) the sequence layout also holds
-``OUT/calibration/image_02.yaml`` and ``image_03.yaml`` (KITTI-360's Mei model files, read by
-``geometry.cameras.read_kitti360_yaml``) and ``sequences/SS/distance_2/NNNNNN.png``, the
-distance along each pixel's ray (what fisheye depth networks predict), same encoding; its
-``calib.txt`` then holds only the linear part ``K`` of the model. Fisheye pixels without a ray
-(outside the image circle) are black with depth 0. Unlike KITTI-360's side-looking fisheyes,
-these look forward.
+For a fisheye rig (``kitti360_fisheye``) the sequence layout also holds::
+
+    OUT/calibration/image_02.yaml, image_03.yaml   KITTI-360's Mei model files (read by
+                                                   geometry.cameras.read_kitti360_yaml)
+    OUT/calibration/ego_mask_image_02.png, ego_mask_image_03.png
+                                       uint8 masks, 255 = usable pixel, 0 = ego vehicle or
+                                       outside the image circle (kitti360.read_mask)
+    OUT/sequences/SS/distance_2/NNNNNN.png  distance along each pixel's ray (what fisheye depth
+                                       networks predict), same encoding as depth_2
+
+and its ``calib.txt`` holds only the linear part ``K`` of the model. Fisheye pixels without a ray
+(outside the image circle) are black with depth 0. Like KITTI-360's fisheyes, these see the ego
+car's body at the image bottom (:func:`ego_vehicle_region`: below a half ellipse 13 % of the
+image high at its centre, shifted towards the car's centreline, i.e. right in image_02 and left
+in image_03): it is painted dark with a smooth vertical shading and a highlight, the same in
+every frame (it moves with the camera), and has depth and distance 0 (``ego_mask=False``:
+neither body nor mask files). Unlike KITTI-360's side-looking fisheyes, these look forward.
+
+With ``crossing=True`` some road users also move across the road (lane changes, pedestrians and
+cyclists crossing; see :func:`.scene.generate_scene`), so that not all independent motion is
+parallel to the ego's: such objects' flow leaves the epipolar lines.
 
 Conventions: camera 0 is the left camera (``P0 = P2``, ``P1 = P3``; see :mod:`.rig`), so the
 poses are those of image_2's camera; world = camera 0 at frame 0 (the first pose is the
@@ -46,6 +60,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
+import functools
 import multiprocessing
 import os
 import pathlib
@@ -66,9 +81,12 @@ __all__ = [
     "calib_object_text",
     "calib_odometry_text",
     "depth_to_png16",
+    "ego_mask",
+    "ego_vehicle_region",
     "format_label_lines",
     "kitti360_yaml_text",
     "object_scene",
+    "paint_ego_vehicle",
     "read_depth_png",
     "render_object_frame",
     "sequence_scene",
@@ -218,6 +236,104 @@ def format_label_lines(labels: dict[str, np.ndarray]) -> list[str]:
 
 
 # =====================================================================================
+# Ego vehicle in fisheye images
+# =====================================================================================
+#: The ego car's body in fisheye images: pixels below the half ellipse ``v > 1 - h sqrt(1 -
+#: ((u - u_c) / a)^2)`` (``u, v`` pixel centres over the image size), ``h`` = 0.13, ``a`` = 0.46,
+#: ``u_c = 0.5 +/- shift`` (towards the car's centreline: right in the left camera).
+_EGO_HEIGHT, _EGO_HALF_WIDTH, _EGO_SHIFT = 0.13, 0.46, 0.035
+
+
+def _require_fisheye(rig: CameraRig, what: str) -> None:
+    if rig.is_pinhole:
+        raise CameraParameterError(f"{what} needs a fisheye (mei) rig, got {rig.name!r}")
+
+
+@functools.lru_cache(maxsize=8)
+def _ego_body(rig: CameraRig, camera: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(region (H, W) bool, paint (H, W, 3) uint8, valid (H, W) bool)``, read-only."""
+    H, W = rig.height, rig.width
+    u = (np.arange(W, dtype=np.float64) + 0.5) / W
+    v = (np.arange(H, dtype=np.float64) + 0.5) / H
+    uc = 0.5 + (-_EGO_SHIFT if camera in (1, 3) else _EGO_SHIFT)
+    x = (u - uc) / _EGO_HALF_WIDTH
+    across = np.sqrt(np.clip(1.0 - x * x, 0.0, None))  # (W,), 0 beyond the ellipse
+    edge = 1.0 - _EGO_HEIGHT * across  # the body's upper edge
+    valid = rig.rays()[3]
+    region = (v[:, None] > edge[None, :]) & valid
+    # Paint: dark, lighter towards the edge (the sky reflected), a highlight along it, darker to
+    # the sides.
+    depth_in = np.clip((v[:, None] - edge[None, :]) / np.maximum(1.0 - edge[None, :], 1e-6), 0, 1)
+    top = np.array([70.0, 74.0, 82.0])
+    bottom = np.array([14.0, 15.0, 18.0])
+    w = np.sqrt(depth_in)[..., None]
+    colour = top * (1.0 - w) + bottom * w
+    colour *= (0.8 + 0.2 * across)[None, :, None]
+    glow = np.exp(-(((depth_in - 0.3) / 0.1) ** 2)) * across[None, :] ** 4
+    colour += 0.55 * glow[..., None] * (np.array([190.0, 196.0, 206.0]) - colour)
+    paint = np.where(region[..., None], np.clip(np.round(colour), 0, 255), 0).astype(np.uint8)
+    for a in (region, paint, valid):
+        a.setflags(write=False)
+    return region, paint, valid
+
+
+def ego_vehicle_region(rig: CameraRig, camera: int = 2) -> np.ndarray:
+    """``(H, W)`` bool: the pixels of a fisheye camera that show the ego car's body.
+
+    Below a half ellipse at the image bottom (13 % of the image high at its centre, 92 % wide,
+    its centre 3.5 % of the width right of the image centre in the left camera, left of it in
+    the right camera), inside the image circle.
+
+    Raises:
+      CameraParameterError: a pinhole rig (its images show no ego vehicle).
+    """
+    _require_fisheye(rig, "ego_vehicle_region")
+    return _ego_body(rig, int(camera))[0].copy()
+
+
+def ego_mask(rig: CameraRig, camera: int = 2) -> np.ndarray:
+    """``(H, W)`` uint8 ego mask of a fisheye camera: 255 = usable pixel, 0 = the ego car's body
+    or no ray (outside the image circle); written as ``calibration/ego_mask_image_0X.png``.
+
+    Raises:
+      CameraParameterError: a pinhole rig.
+    """
+    _require_fisheye(rig, "ego_mask")
+    return _ego_mask_image(rig, int(camera))
+
+
+def _ego_mask_image(rig: CameraRig, camera: int) -> np.ndarray:
+    region, _, valid = _ego_body(rig, camera)
+    return np.where(valid & ~region, 255, 0).astype(np.uint8)
+
+
+def paint_ego_vehicle(view: View, rig: CameraRig, camera: int = 2) -> View:
+    """The fisheye view with the ego car's body painted in (:func:`ego_vehicle_region`).
+
+    There the image holds the body's paint (the same in every frame), depth, distance and
+    reflectance are 0, ``instance`` is -1 and ``surface`` 0 (no ground truth); the per-object
+    pixel counts and boxes stay those of the render.
+
+    Raises:
+      CameraParameterError: a pinhole rig.
+    """
+    _require_fisheye(rig, "paint_ego_vehicle")
+    region, paint, _ = _ego_body(rig, int(camera))
+    if view.image.shape[:2] != region.shape:
+        raise Jaxvision3dError(f"view is {view.image.shape[:2]}, rig {region.shape}")
+    image = np.where(region[..., None], paint, view.image)
+    return dataclasses.replace(
+        view,
+        image=image,
+        depth=np.where(region, np.float32(0), view.depth),
+        distance=np.where(region, np.float32(0), view.distance),
+        instance=np.where(region, np.int32(-1), view.instance),
+        surface=np.where(region, np.uint8(0), view.surface),
+        reflectance=np.where(region, np.float32(0), view.reflectance),
+    )
+
+
+# =====================================================================================
 # Sparse depth
 # =====================================================================================
 def velodyne_points(view: View, rig: CameraRig, *, max_range: float = 120.0) -> np.ndarray:
@@ -292,11 +408,18 @@ def sequence_scene(
     num_frames: int,
     fps: float = 10.0,
     ego_speed: tuple[float, float] = (5.0, 13.0),
+    crossing: bool = False,
     **scene_kwargs,
 ) -> sc.Scene:
-    """The scene of sequence ``sequence`` (an ego path lasting ``num_frames / fps`` seconds)."""
+    """The scene of sequence ``sequence`` (an ego path lasting ``num_frames / fps`` seconds).
+
+    ``crossing``: also road users moving across the road (:func:`.scene.generate_scene`); the
+    scene without it is unchanged.
+    """
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, _KIND_SEQUENCE, int(sequence)])
     kwargs = {"s_range": (-40.0, 170.0), **scene_kwargs}
+    if crossing:
+        kwargs["crossing"] = True
     return sc.generate_scene(
         rng,
         mount_height=rig.mount_height,
@@ -455,8 +578,10 @@ def write_object_dataset(
 
 
 def _sequence_chunk(job) -> None:
-    out, sequence, frames, seed, rig, num_frames, fps, vo_points, vo_noise = job
-    scene = sequence_scene(sequence, seed=seed, rig=rig, num_frames=num_frames, fps=fps)
+    out, sequence, frames, seed, rig, num_frames, fps, vo_points, vo_noise, crossing, body = job
+    scene = sequence_scene(
+        sequence, seed=seed, rig=rig, num_frames=num_frames, fps=fps, crossing=crossing
+    )
     seq = pathlib.Path(out) / "sequences" / f"{sequence:02d}"
     writer = _Writer()
     try:
@@ -465,6 +590,9 @@ def _sequence_chunk(job) -> None:
             T = scene.ego_pose(t)
             left = render_view(scene, rig, T_world_cam=T, time=t, camera=2)
             right = render_view(scene, rig, T_world_cam=T, time=t, camera=3)
+            if body:
+                left = paint_ego_vehicle(left, rig, 2)
+                right = paint_ego_vehicle(right, rig, 3)
             rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, _KIND_SEQUENCE, sequence, i, 0x70])
             sparse = vo_depth(left, num_points=vo_points, noise=vo_noise, rng=rng)
             writer.submit(_write_sequence_frame, seq, f"{i:06d}", left, right, sparse, rig)
@@ -492,11 +620,14 @@ def write_sequence_dataset(
     vo_points: int = 500,
     vo_noise: float = 0.05,
     workers: int = 1,
+    crossing: bool = False,
+    ego_mask: bool = True,
 ) -> dict:
     """Writes image sequences in the KITTI odometry layout (module docstring).
 
     The ego car follows its lane with smoothly varying speed (5-13 m/s) through curves; other
-    road users move independently (constant speed per lane or sidewalk strip).
+    road users move independently (constant speed per lane or sidewalk strip, and with
+    ``crossing`` also across the road).
 
     Args:
       out: output folder (created).
@@ -508,6 +639,10 @@ def write_sequence_dataset(
       vo_points: maximum number of sparse VO depths per frame (>= 0).
       vo_noise: multiplicative log-normal noise of the VO depths (>= 0).
       workers: processes rendering in parallel (the output does not depend on it).
+      crossing: some road users also move across the road: cars change lanes, pedestrians and
+        cyclists cross it (:func:`.scene.generate_scene`). Off, the output is that of before.
+      ego_mask: fisheye rigs only: paint the ego car's body into the images (depth 0 there) and
+        write ``calibration/ego_mask_image_0X.png`` (module docstring).
 
     Returns:
       A summary: ``{"sequences", "frames"}``.
@@ -523,12 +658,16 @@ def write_sequence_dataset(
     rig = rig or camera_preset("kitti")
     out = pathlib.Path(out)
     (out / "poses").mkdir(parents=True, exist_ok=True)
+    body = bool(ego_mask) and not rig.is_pinhole
     if not rig.is_pinhole:
         (out / "calibration").mkdir(exist_ok=True)
         for camera in (2, 3):
             (out / "calibration" / f"image_{camera:02d}.yaml").write_text(
                 kitti360_yaml_text(rig, camera)
             )
+            if body:
+                path = out / "calibration" / f"ego_mask_image_{camera:02d}.png"
+                _write_png(path, _ego_mask_image(rig, camera))
     jobs = []
     per_seq = max(1, workers // num_sequences) if workers > num_sequences else 1
     for sequence in range(num_sequences):
@@ -541,7 +680,7 @@ def write_sequence_dataset(
         times = np.arange(num_frames) / fps
         (seq / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
         scene = sequence_scene(sequence, seed=seed, rig=rig, num_frames=num_frames, fps=fps)
-        T = scene.ego_pose(times)
+        T = scene.ego_pose(times)  # the same with crossing road users
         T = np.linalg.inv(T[0]) @ T
         rows = T[:, :3, :].reshape(num_frames, 12)
         (out / "poses" / f"{sequence:02d}.txt").write_text(
@@ -559,6 +698,8 @@ def write_sequence_dataset(
                     float(fps),
                     vo_points,
                     float(vo_noise),
+                    bool(crossing),
+                    body,
                 )
             )
     _run(_sequence_chunk, jobs, workers)
