@@ -15,9 +15,12 @@ Commands::
     python -m experiments.fsnet --config=experiments/fsnet.py:demo --workdir=runs/fsnet_demo
     # one stage only (the others are read from the workdir)
     python -m experiments.fsnet --config=experiments/fsnet.py:demo --config.stage=teacher ...
-    # paper settings on KITTI odometry-layout sequences (sequences/NN/image_2, poses/NN.txt)
+    # paper settings on KITTI raw drives (oxts poses; validation depth inside each drive)
     python -m experiments.fsnet --config=experiments/fsnet.py:kitti_raw \\
-        --config.data.root=/data/kitti_odometry --workdir=runs/fsnet_kitti
+        --config.data.root=/data/kitti_raw \\
+        --config.data.train_sequences="('2011_09_26/2011_09_26_drive_0001_sync',)" \\
+        --config.data.val_sequences="('2011_09_26/2011_09_26_drive_0002_sync',)" \\
+        --config.data.depth_folder=proj_depth/groundtruth/image_02 --workdir=runs/fsnet_kitti
 
 Stages (``--config.stage``): ``teacher`` (photometric training, ``workdir/teacher``),
 ``student`` (photometric + distillation from the teacher checkpoint, ``workdir/student``),
@@ -27,8 +30,10 @@ the three in order). Every training stage resumes from its latest checkpoint.
 Presets: ``smoke`` (seconds; tests), ``demo`` (synthetic, CPU minutes), ``kitti_raw``,
 ``kitti360`` and ``nuscenes`` (the paper settings: 192x640 (nuScenes 288x512 with camera-aware
 bins, ``base_fx`` 369, 64 bins), batch 12, Adam 1e-4, StepLR(15, 0.1), 20 epochs, clip 35,
-RandomWarpAffine + mirror + colour augmentation). Data sets in the KITTI odometry layout
-(``data.kind=kitti_odometry``) are read directly; the synthetic world writes that layout.
+RandomWarpAffine + mirror + colour augmentation). Readers (``data.kind``): ``kitti_raw`` (raw
+drives, oxts poses), ``kitti360`` (KITTI-360 drives, perspective ``image_00`` here; fisheye in
+:mod:`experiments.fsnet_fisheye`) and ``kitti_odometry`` (the KITTI odometry layout, which the
+synthetic world writes and into which other posed data such as nuScenes sweeps can be converted).
 
 Ablations of the thesis (equal budget): ``--config.model.head=sigmoid|exp|multichannel``,
 ``--config.loss.motion_mask=True`` (epipolar flow mask, OpenCV flow replacing ArFlow, see
@@ -102,12 +107,16 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.seed = 0 if not paper else 123
 
     c.data = ml_collections.ConfigDict()
-    c.data.kind = "kitti_odometry" if paper else "synthetic"
-    c.data.root = ""  # kitti_odometry layout: sequences/NN/..., poses/NN.txt
+    c.data.kind = {"kitti_raw": "kitti_raw", "kitti360": "kitti360"}.get(
+        preset, "kitti_odometry" if paper else "synthetic"
+    )
+    # kitti_odometry: sequences/NN/..., poses/NN.txt; kitti_raw: the raw data root (date
+    # folders); kitti360: the KITTI-360 root (calibration/, data_2d_raw/, data_poses/).
+    c.data.root = ""
     c.data.cache_dir = str(DATA_CACHE)
     c.data.camera = "nuscenes_front" if preset == "nuscenes" else "kitti"  # synthetic rig preset
     c.data.camera_model = "pinhole"  # "pinhole" | "mei" | "kb" (fisheye: experiments.fsnet_fisheye)
-    c.data.image = "image_2"
+    c.data.image = {"kitti_raw": "image_02", "kitti360": "image_00"}.get(preset, "image_2")
     c.data.render_size = {"smoke": (64, 192), "demo": (64, 224)}.get(preset, (192, 640))
     c.data.num_sequences = {"smoke": 1, "demo": 8}.get(preset, 0)  # synthetic training sequences
     c.data.frames_per_sequence = {"smoke": 6, "demo": 120}.get(preset, 0)
@@ -255,7 +264,7 @@ def open_sequences(cfg, split: str) -> list[kitti_odometry.KittiOdometrySequence
     if d.kind == "synthetic":
         root = synthetic_root(cfg) / split
         ids = sorted(p.name for p in (root / "sequences").iterdir() if p.is_dir())
-    elif d.kind in ("kitti_odometry", "kitti360"):
+    elif d.kind in ("kitti_odometry", "kitti_raw", "kitti360"):
         if not d.root:
             raise Jaxvision3dError(f"data.kind={d.kind} needs --config.data.root")
         root = pathlib.Path(d.root)
@@ -264,9 +273,26 @@ def open_sequences(cfg, split: str) -> list[kitti_odometry.KittiOdometrySequence
             raise Jaxvision3dError(f"set --config.data.{split}_sequences for {root}")
     else:
         raise Jaxvision3dError(
-            f"unknown data.kind {d.kind!r}: synthetic, kitti_odometry or kitti360"
+            f"unknown data.kind {d.kind!r}: synthetic, kitti_odometry, kitti_raw or kitti360"
         )
     offsets = tuple(d.frame_offsets) if split == "train" else ()
+    if d.kind == "kitti_raw":
+        from jaxvision3d.data import kitti_raw
+
+        # KITTI raw drives (oxts poses): ids are drive folders relative to the root, e.g.
+        # "2011_09_26/2011_09_26_drive_0001_sync"; validation ground truth in
+        # <drive>/<depth_folder>/%010d.png (e.g. the depth benchmark's
+        # proj_depth/groundtruth/image_02 copied into the drive).
+        return [
+            kitti_raw.KittiRawDrive(
+                root / drive,
+                camera=d.image,
+                frame_offsets=offsets,
+                filter_static=d.filter_static and split == "train",
+                static_threshold=d.static_threshold,
+            )
+            for drive in ids
+        ]
     if d.kind == "kitti360":
         from jaxvision3d.data import kitti360
 
@@ -317,15 +343,17 @@ def sequence_camera(cfg, seq) -> tuple[np.ndarray, np.ndarray]:
     """``(K, dist)`` of a sequence's camera at its image size.
 
     KITTI-360 drives carry their camera; KITTI odometry-layout sequences are pinhole (``K`` from
-    ``calib.txt``) unless ``data.camera_model="mei"``, when the Mei model is read from
-    ``<root>/calibration/image_0X.yaml`` (the synthetic fisheye layout, KITTI-360's files).
+    ``calib.txt``) unless ``data.camera_model`` is ``"mei"``: the Mei model read from
+    ``<root>/calibration/image_0X.yaml`` (the synthetic fisheye layout, KITTI-360's files), or
+    ``"kb"``: the Kannala-Brandt model fitted to it
+    (:func:`~jaxvision3d.geometry.cameras.kannala_brandt_from_mei`).
     """
     if hasattr(seq, "camera") and isinstance(seq.camera, cameras.MeiUnified | cameras.Pinhole):
         return camera_arrays(seq.camera)
     model = cfg.data.camera_model
     if model == "pinhole":
         return np.asarray(seq.K, np.float64), np.zeros(5, np.float32)
-    if model == "mei":
+    if model in ("mei", "kb"):
         path = seq.root / "calibration" / f"image_{int(cfg.data.image[-1]):02d}.yaml"
         cam, size = cameras.read_kitti360_yaml(path)
         h, w = seq.load_image(int(seq.frames[0])).shape[:2]
@@ -333,8 +361,12 @@ def sequence_camera(cfg, seq) -> tuple[np.ndarray, np.ndarray]:
             raise Jaxvision3dError(
                 f"{path}: calibrated for {size[0]}x{size[1]} but the images are {h}x{w}"
             )
+        if model == "kb":  # the OpenCV fisheye model fitted to the Mei calibration
+            cam, _ = cameras.kannala_brandt_from_mei(cam)
         return camera_arrays(cam)
-    raise Jaxvision3dError(f"camera_model {model!r}: pinhole or mei (from the calibration yaml)")
+    raise Jaxvision3dError(
+        f"camera_model {model!r}: pinhole, mei or kb (from the Mei calibration yaml)"
+    )
 
 
 class FrameDataset:
@@ -370,7 +402,10 @@ class FrameDataset:
         return len(self.index)
 
     def _map(self, seq, folder: str, frame: int, scale: float) -> np.ndarray:
-        path = seq.sequence_dir / folder / f"{frame:06d}.png"
+        if hasattr(seq, "sequence_dir"):  # odometry layout: 6-digit names
+            path = seq.sequence_dir / folder / f"{frame:06d}.png"
+        else:  # KITTI raw drives: 10-digit names
+            path = seq.drive_dir / folder / f"{frame:010d}.png"
         return read_depth_map(path, scale)
 
     def __getitem__(self, i: int) -> dict:

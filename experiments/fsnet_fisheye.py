@@ -24,6 +24,10 @@ After training, the model is also run on the real KITTI-360 fisheye frame shippe
 pixels have LiDAR ray distances): ``figures/kitti360_real_*.png`` and ``kitti360_real/...``
 metrics (a domain gap: the model has only seen the synthetic world through a forward-looking lens,
 KITTI-360's fisheyes look sideways). Stages and presets as in :mod:`experiments.fsnet`.
+
+``--config.data.camera_model=kb`` trains and evaluates with the Kannala-Brandt (OpenCV fisheye)
+model fitted to the Mei calibration (:func:`jaxvision3d.geometry.cameras.kannala_brandt_from_mei`:
+0.06 px radial difference up to the fitted angle at KITTI-360's 1400 px) instead of Mei itself.
 """
 
 from __future__ import annotations

@@ -57,6 +57,7 @@ __all__ = [
     "backproject",
     "pixel_grid",
     "in_image",
+    "kannala_brandt_from_mei",
 ]
 
 # Points closer than this to the camera plane (pinhole) or to the optical axis are treated
@@ -554,6 +555,51 @@ class MeiUnified(_CameraBase):
         ray = jnp.stack([factor * x, factor * y, factor - self.xi], -1)
         valid = converged & inside & (ray[..., 2] > -self._w()) & self.params_valid()
         return ray, valid
+
+
+def kannala_brandt_from_mei(
+    cam: MeiUnified, *, max_angle: float | None = None, num: int = 2048
+) -> tuple[KannalaBrandt, float]:
+    """The Kannala-Brandt camera closest to a (radially symmetric) Mei camera.
+
+    Both models map the angle ``theta`` of a ray to the optical axis to a normalised image
+    radius: Mei ``m_d(theta) = m (1 + k1 m^2 + k2 m^4)`` with ``m = sin(theta) / (cos(theta) +
+    xi)``, Kannala-Brandt ``theta (1 + k1 theta^2 + ... + k4 theta^8)``. Mei's slope at the axis
+    is ``1 / (1 + xi)``, so the fit is ``m_d ~ a0 theta + a1 theta^3 + ... + a4 theta^9`` (linear
+    least squares over ``[0, max_angle]``) and the KB camera has focal lengths ``a0 fx, a0 fy``,
+    the same principal point and ``k_i = a_i / a0``. Mei's tangential terms ``p1, p2`` have no
+    KB counterpart and are dropped (KITTI-360: ~4e-4).
+
+    Args:
+      cam: a single (unbatched, concrete) Mei camera.
+      max_angle: radians; default the largest angle at which Mei is still valid and increasing
+        (at most 100 degrees).
+      num: angles sampled.
+
+    Returns:
+      ``(kb, max_error_px)``: the camera and the largest radial difference of the two models over
+      the fitted angles, in pixels (``max(fx, fy)`` times the normalised difference).
+    """
+    p = {k: float(np.asarray(getattr(cam, k))) for k in MeiUnified._fields}
+    xi, k1, k2 = p["xi"], p["k1"], p["k2"]
+    w = xi if xi <= 1.0 else 1.0 / xi
+    limit = min(math.radians(100.0), math.acos(-w) - 1e-3)
+    theta = np.linspace(1e-4, limit, 4 * num)
+    m = np.sin(theta) / (np.cos(theta) + xi)
+    md = m * (1 + k1 * m**2 + k2 * m**4)
+    increasing = np.diff(md, prepend=0.0) > 0
+    if max_angle is None:
+        bad = np.flatnonzero(~increasing)
+        max_angle = float(theta[bad[0] - 1]) if bad.size else float(limit)
+    theta = np.linspace(1e-4, max_angle, num)
+    m = np.sin(theta) / (np.cos(theta) + xi)
+    md = m * (1 + k1 * m**2 + k2 * m**4)
+    A = np.stack([theta ** (2 * i + 1) for i in range(5)], 1)
+    a = np.linalg.lstsq(A, md, rcond=None)[0]
+    err = float(np.max(np.abs(A @ a - md)) * max(p["fx"], p["fy"]))
+    k = [float(c / a[0]) for c in a[1:]]
+    kb = KannalaBrandt(p["fx"] * a[0], p["fy"] * a[0], p["cx"], p["cy"], *k)
+    return kb, err
 
 
 def read_kitti360_yaml(path) -> tuple[MeiUnified, tuple[int, int]]:

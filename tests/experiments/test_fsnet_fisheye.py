@@ -30,9 +30,12 @@ def test_fisheye_camera_comes_from_the_calibration_yaml(smoke_config):
     assert sample["image"].shape[:2] == (h, w)
 
 
-def test_true_radial_distance_minimises_the_fisheye_photometric_loss(smoke_config):
-    """Mei warping with radial distances: the rendered ray distance beats wrong scales."""
+@pytest.mark.parametrize("model", ["mei", "kb"])
+def test_true_radial_distance_minimises_the_fisheye_photometric_loss(smoke_config, model):
+    """Fisheye warping with radial distances: the rendered ray distance beats wrong scales, with
+    the Mei calibration and with the Kannala-Brandt model fitted to it."""
     config = smoke_config.copy_and_resolve_references()
+    config.data.camera_model = model
     dataset = fsnet.train_dataset(config)
     samples = []
     for i in (0, 1):
@@ -46,7 +49,7 @@ def test_true_radial_distance_minimises_the_fisheye_photometric_loss(smoke_confi
         samples.append(T.Compose([T.ConvertToFloat(), T.KeepOriginal(), T.Normalize()])(s))
     batch = loader_lib.collate(samples, max_objects=0)
     dev = fsnet.device_batch(batch)
-    cam = fsnet.batch_camera("mei", dev["K"], dev["dist"])
+    cam = fsnet.batch_camera(model, dev["K"], dev["dist"])
 
     def loss(scale):
         value, _ = photometric.photometric_loss(
@@ -57,6 +60,7 @@ def test_true_radial_distance_minimises_the_fisheye_photometric_loss(smoke_confi
             [dev["T_src_tgt"][:, s] for s in range(dev["T_src_tgt"].shape[1])],
             depth_type="radial",
             mask=dev["mask"],
+            overlap_penalty=None,  # the KB fit's valid cone ends slightly inside Mei's rim
             automask=False,
             smoothness_weight=0.0,
         )

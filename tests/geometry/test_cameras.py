@@ -476,3 +476,21 @@ def test_traced_out_of_range_parameters_mark_outputs_invalid():
     for x in (pixels, rays):
         assert bool(jnp.all(jnp.isfinite(x)))
     assert not bool(jnp.any(valid)) and not bool(jnp.any(rvalid))
+
+
+def test_kannala_brandt_fitted_to_mei_projects_like_it():
+    """The KITTI-360 image_02 Mei model and its KB fit agree on rays up to the fitted angle."""
+    mei = C.MeiUnified(1336.0, 1335.8, 716.0, 705.7, 2.2134, 0.01657, 1.6797)
+    kb, err = C.kannala_brandt_from_mei(mei)
+    assert err < 0.1
+    theta = np.linspace(0.0, np.radians(95.0), 200)
+    phi = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+    t, f = np.meshgrid(theta, phi)
+    rays = np.stack([np.sin(t) * np.cos(f), np.sin(t) * np.sin(f), np.cos(t)], -1)
+    uv_mei, ok_mei = mei.project(jnp.asarray(rays))
+    uv_kb, ok_kb = kb.project(jnp.asarray(rays))
+    assert bool(jnp.all(ok_mei & ok_kb))
+    # fx != fy by 0.2 px: the KB fit shares Mei's focal ratio, so allow a fraction of a pixel.
+    assert float(jnp.max(jnp.linalg.norm(uv_mei - uv_kb, axis=-1))) < 0.5
+    # A camera at rest on the axis maps to the principal point in both.
+    np.testing.assert_allclose(np.asarray(uv_kb[:, 0]), [[716.0, 705.7]] * 16, atol=1e-6)
