@@ -72,9 +72,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.model.depth_type = "radial"
     c.model.num_bins = 4 if preset == "smoke" else 64
     c.model.d_max = 150.0
-    if preset == "demo":  # fisheye rendering costs more per frame: a smaller set, equal steps
+    if preset == "demo":  # fisheye rendering costs more per frame: a smaller set, fewer steps
         c.data.num_sequences, c.data.frames_per_sequence = 6, 100
         c.data.val_sequences_count, c.data.val_frames_per_sequence = 2, 30
+        c.train.teacher_steps = c.train.student_steps = c.optim.t_max = 300
     c.eval.crop = ""  # no Garg crop: the image circle and the ego mask select the pixels
     c.eval.post_opt = preset != "smoke"
     c.eval.real_kitti360 = str(SHARED_KITTI360) if preset != "kitti360" else ""
