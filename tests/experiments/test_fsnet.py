@@ -154,3 +154,21 @@ def test_motion_masks_are_cached_and_excluded_from_the_loss(smoke_config):
     # A second dataset reads the same masks from the cache.
     again = fsnet.train_dataset(config)[0]["motion_mask"]
     np.testing.assert_array_equal(again, moving)
+
+
+def test_kitti_odometry_layout_is_read_like_the_synthetic_default(smoke_config):
+    """``data.kind=kitti_odometry`` (real sequences) reads the same frames, poses and cameras."""
+    config = smoke_config.copy_and_resolve_references()
+    synthetic = fsnet.train_dataset(config)
+    config.data.kind = "kitti_odometry"
+    config.data.root = str(fsnet.synthetic_root(config) / "train")
+    config.data.train_sequences = (0,)
+    real = fsnet.train_dataset(config)
+    assert len(real) == len(synthetic) > 0
+    a, b = real[0], synthetic[0]
+    np.testing.assert_array_equal(a["image"], b["image"])
+    np.testing.assert_allclose(a["K"], b["K"])
+    for name in ("prev", "next"):
+        np.testing.assert_allclose(a["T_src_tgt"][name], b["T_src_tgt"][name])
+    # The ego car drives forward: the previous frame sees the target's points farther away.
+    assert a["T_src_tgt"]["prev"][2, 3] > 0 > a["T_src_tgt"]["next"][2, 3]
