@@ -11,7 +11,7 @@ of a data set: a stereo pair (image_2 and image_3) with dense depth plus labels 
 Measured per image size (``kitti`` preset):
 
 * ``render_view_ms``: one view (ray casting and shading) of an object scene, wall clock, median
-  and minimum over frames;
+  and minimum over frames; ``render_view_fps`` = 1000 / median: views per second of one core;
 * ``object_frame_ms``: scene generation + both views + labels + LiDAR points, in memory;
 * ``{object,sequence}_dataset``: ``write_object_dataset`` / ``write_sequence_dataset`` end to
   end (process start-up included) with 1 and 2 worker processes: frames/s (wall clock) and CPU
@@ -19,12 +19,15 @@ Measured per image size (``kitti`` preset):
 
 The machine may be shared with other jobs, which slows the wall-clock numbers but hardly the CPU
 time; ``fps_2_cores_from_cpu = 2000 / cpu_ms_per_frame`` is the throughput two otherwise idle
-cores would give with perfect scaling. The load average before and after is recorded.
+cores would give with perfect scaling. The load average before and after is recorded, and
+``previous`` keeps the date, command and results of the file this run replaces (for
+before/after comparisons; its own ``previous`` is dropped).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pathlib
 import resource
@@ -35,7 +38,7 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import write_result  # noqa: E402
+from benchmarks.common import RESULTS, write_result  # noqa: E402
 from jaxvision3d.data import synthetic as S  # noqa: E402
 
 
@@ -78,6 +81,7 @@ def _measure(rig, frames: int, dataset_frames: int) -> dict:
         S.render_object_frame(i, seed=0, rig=rig)
 
     out = {"render_view_ms": _per_frame_ms(view, frames)}
+    out["render_view_fps"] = 1000.0 / out["render_view_ms"]["median"]
     out["object_frame_ms"] = _per_frame_ms(object_frame, frames)
     for kind in ("object", "sequence"):
         for workers in (1, 2):
@@ -93,6 +97,15 @@ def _rounded(x):
     return round(x, 2) if isinstance(x, float) else x
 
 
+def _previous() -> dict | None:
+    """Date, command and results of the result file this run replaces, if any."""
+    try:
+        old = json.loads((RESULTS / "synthetic_render.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return {k: old[k] for k in ("date", "command", "results") if k in old}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=24, help="frames per in-memory timing")
@@ -104,6 +117,7 @@ def main() -> None:
     )
     parser.add_argument("--sizes", default="192x640,288x1280")
     args = parser.parse_args()
+    previous = _previous()
     load_before = os.getloadavg()
     results = {}
     for size in args.sizes.split(","):
@@ -129,6 +143,7 @@ def main() -> None:
             "target_met_cpu_estimate_2_cores": {
                 k: small.get(f"{k}_fps_2_cores_from_cpu", 0.0) >= 20 for k in measured
             },
+            "previous": previous,
         },
     )
     print(f"wrote {path}")

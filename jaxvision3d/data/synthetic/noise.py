@@ -54,25 +54,27 @@ def remap_flat(tile: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _remap(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of flat in-range coordinates (replicated border)."""
+    """Bilinear lookup of flat in-range coordinates (replicated border).
+
+    ``cv2.remap`` wants 2D maps: the whole rows of ``_CHUNK`` points go in one call, written
+    straight into the output, and the remainder in a second one-row call (no padded copies).
+    """
     n = u.size
-    if n == 0:
-        return np.zeros(0, np.float32)
-    rows = -(-n // _CHUNK)
-    pad = rows * _CHUNK - n
+    out = np.empty(n, np.float32)
     uf = u.astype(np.float32, copy=False)
     vf = v.astype(np.float32, copy=False)
-    if pad:
-        uf = np.concatenate([uf, np.zeros(pad, np.float32)])
-        vf = np.concatenate([vf, np.zeros(pad, np.float32)])
-    out = cv2.remap(
-        image,
-        uf.reshape(rows, _CHUNK),
-        vf.reshape(rows, _CHUNK),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return out.reshape(-1)[:n]
+    full = n - n % _CHUNK
+    for lo, hi, rows in ((0, full, full // _CHUNK), (full, n, 1)):
+        if hi > lo:
+            cv2.remap(
+                image,
+                uf[lo:hi].reshape(rows, -1),
+                vf[lo:hi].reshape(rows, -1),
+                cv2.INTER_LINEAR,
+                dst=out[lo:hi].reshape(rows, -1),
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+    return out
 
 
 class NoiseTexture:
@@ -122,6 +124,7 @@ class NoiseTexture:
         self._atlas = atlas
         self._sizes = np.array(sizes, np.float32)
         self._offsets = np.array(offsets, np.float32)
+        self._scales = self._sizes / np.float32(size)  # 2^-level, exact
 
     def sample(self, u: np.ndarray, v: np.ndarray, footprint: np.ndarray | float) -> np.ndarray:
         """Trilinear lookup.
@@ -134,30 +137,68 @@ class NoiseTexture:
           ``(...)`` float32 noise values (unit std where the footprint is below one texel,
           fading towards 0 for larger footprints).
         """
-        u = np.asarray(u, dtype=np.float32)
-        v = np.asarray(v, dtype=np.float32)
+        f32 = np.float32
+        u = np.asarray(u, dtype=f32)
+        v = np.asarray(v, dtype=f32)
         shape = np.broadcast_shapes(u.shape, v.shape, np.shape(footprint))
         u = np.broadcast_to(u, shape).reshape(-1)
         v = np.broadcast_to(v, shape).reshape(-1)
         fp = np.broadcast_to(np.asarray(footprint, dtype=np.float32), shape).reshape(-1)
         top = len(self.levels) - 1
-        lam = np.minimum(np.log2(np.maximum(fp, np.float32(1.0))), np.float32(top - 1e-4))
+        lam = np.minimum(np.log2(np.maximum(fp, f32(1.0))), f32(top - 1e-4))
         level_f = np.floor(lam)
         frac = lam - level_f
         level = level_f.astype(np.intp)
-        out = (1.0 - frac) * self._lookup(u, v, level)
-        out += frac * self._lookup(u, v, level + 1)
+        # Level-0 coordinates of texel centres, wrapped into [0.5, size + 0.5] once instead of
+        # at every level (exact but for a rounding of tiny negative coordinates to size + 0.5,
+        # which the border covers too).
+        uh, vh = self._wrap(u), self._wrap(v)
+        scale = self._scales[level]  # 2^-level
+        offset = self._offsets[level]  # the level's column in the atlas
+        out = self._lookup(uh, vh, scale, offset)
+        out *= 1.0 - frac
+        # The next level (half the size, right of this one) has weight frac: skip the pixels
+        # with frac = 0 (footprints under one texel), whose term is exactly 0, where they are
+        # most.
+        blend = np.flatnonzero(frac > 0) if fp.size else np.zeros(0, np.intp)
+        subset = 2 * blend.size < fp.size
+        if subset:
+            uh, vh, scale, offset, frac = (x[blend] for x in (uh, vh, scale, offset, frac))
+        if blend.size:
+            next_offset = scale * f32(self.size)  # the level's size
+            next_offset += offset
+            next_offset += f32(2.0)
+            nxt = self._lookup(uh, vh, scale * f32(0.5), next_offset)
+            nxt *= frac
+            if subset:
+                out[blend] += nxt
+            else:
+                out += nxt
         return out.reshape(shape)
 
-    def _lookup(self, u: np.ndarray, v: np.ndarray, level: np.ndarray) -> np.ndarray:
-        """Bilinear samples of per-pixel pyramid levels (flat arrays) from the atlas."""
-        n = self._sizes[level]
-        inv = np.float32(1.0) / n
-        scale = n * np.float32(1.0 / self.size)
-        ul = (u + 0.5) * scale - 0.5
-        vl = (v + 0.5) * scale - 0.5
-        ul -= np.floor(ul * inv) * n  # np.mod is several times slower on float32
-        vl -= np.floor(vl * inv) * n
-        ul += 1.0 + self._offsets[level]
-        vl += 1.0
+    def _wrap(self, x: np.ndarray) -> np.ndarray:
+        """``x mod size + 0.5`` (``np.mod`` is several times slower on float32)."""
+        f32 = np.float32
+        k = x * f32(1.0 / self.size)
+        np.floor(k, out=k)
+        k *= f32(self.size)
+        out = x - k
+        out += f32(0.5)
+        return out
+
+    def _lookup(
+        self, uh: np.ndarray, vh: np.ndarray, scale: np.ndarray, offset: np.ndarray
+    ) -> np.ndarray:
+        """Bilinear samples from the atlas (flat arrays) at per-pixel levels.
+
+        ``uh, vh`` are wrapped level-0 coordinates of texel centres (:meth:`_wrap`); the level
+        has ``size * scale`` texels and its bordered cell starts at atlas column ``offset``.
+        Its texel coordinate ``uh * scale - 0.5`` lies in ``[-0.5, n]``, within the 1-texel
+        periodic border, so no further wrap is needed.
+        """
+        f32 = np.float32
+        ul = uh * scale
+        ul += offset + f32(0.5)  # - 0.5 + the border texel + the cell's column
+        vl = vh * scale
+        vl += f32(0.5)
         return _remap(self._atlas, ul, vl)

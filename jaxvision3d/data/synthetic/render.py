@@ -17,6 +17,13 @@ Appearance (all view-independent, so that two views of a surface agree photometr
 shading with a sun and a sky dome, sun shadows cast by every box onto the ground (boxes receive no
 shadows), anti-aliased procedural textures (mip-mapped noise, box-filtered markings and windows),
 and distance fog towards the horizon colour.
+
+Implementation: the shading works on the flat lists of sky, ground and box pixels, with planar
+``(3, N)`` float32 colours (contiguous per channel); each pattern is evaluated only on the
+pixels it can affect (the zones of the road cross-section, dashed lines, facade windows, the
+next mip level of a texture), and the hot helpers reuse their temporaries in place. On arrays
+of ~10^5 pixels numpy's cost is memory traffic and the page faults of fresh allocations more
+than arithmetic.
 """
 
 from __future__ import annotations
@@ -92,6 +99,33 @@ class _Rays:
     t_ground: np.ndarray  # ray parameter of the ground hit (inf above the horizon), float32
     focal: float
     pinhole: bool
+    # Flat float32 per-pixel tables (row-major over the ray grid), gathered by the shading:
+    # the ray (px_dx, px_dy, px_dz) with |d| = px_n computed in float32, and the float32 casts
+    # of the float64 norm and z component that turn ray parameters into distance and depth.
+    px_dx: np.ndarray
+    px_dy: np.ndarray
+    px_dz: np.ndarray | np.float32  # the scalar 1 for the pinhole
+    px_n: np.ndarray
+    px_norm: np.ndarray
+    px_dz64: np.ndarray | None  # None for the pinhole (dz = 1)
+
+
+def _pixel_tables(dx, dy, dz, norm, pinhole: bool) -> dict:
+    """The flat ``px_*`` fields of :class:`_Rays` for a ray grid (broadcastable pieces)."""
+    f32 = np.float32
+    shape = np.broadcast_shapes(dx.shape, dy.shape, dz.shape)
+    if pinhole:
+        pdx = np.tile(dx[0].astype(f32), shape[0])
+        pdy = np.repeat(dy[:, 0].astype(f32), shape[1])
+        pdz = f32(1.0)
+        n = np.sqrt(pdx * pdx + pdy * pdy + 1.0)
+        dz64 = None
+    else:
+        pdx, pdy, pdz = (np.broadcast_to(a, shape).reshape(-1).astype(f32) for a in (dx, dy, dz))
+        n = np.sqrt(pdx * pdx + pdy * pdy + pdz * pdz)
+        dz64 = np.broadcast_to(dz, shape).reshape(-1).astype(f32)
+    px_norm = np.broadcast_to(norm, shape).reshape(-1).astype(f32)
+    return dict(px_dx=pdx, px_dy=pdy, px_dz=pdz, px_n=n, px_norm=px_norm, px_dz64=dz64)
 
 
 @functools.lru_cache(maxsize=8)
@@ -115,6 +149,7 @@ def _rays(rig: CameraRig) -> _Rays:
         tg.astype(np.float32),
         float(np.sqrt(rig.fx * rig.fy)),
         rig.is_pinhole,
+        **_pixel_tables(dx, dy, dz, norm, rig.is_pinhole),
     )
 
 
@@ -139,7 +174,7 @@ def _sky_rays(rig: CameraRig) -> _Rays:
     return _Rays(
         dx, dy, dz, np.ones((H, W), bool), norm, dx[0].astype(np.float32),
         dy[:, 0].astype(np.float32), np.zeros((rows, 1), np.float32),
-        float(np.sqrt(rig.fx * rig.fy)) / f, True,
+        float(np.sqrt(rig.fx * rig.fy)) / f, True, **_pixel_tables(dx, dy, dz, norm, True),
     )  # fmt: skip
 
 
@@ -377,7 +412,7 @@ def render_view(
                     m = amodal_masks[o] = np.zeros((ov1 - ov0, ou1 - ou0), bool)
                 m[v0 - ov0 : v1 - ov0, u0 - ou0 : u1 - ou0] |= hit
         if batched.any():
-            _batched_pass(np.flatnonzero(batched), win, slabs, owner, zbuf, pid, amodal, W)
+            _batched_pass(np.flatnonzero(batched), win, slabs, owner, obj_win, zbuf, pid, amodal, W)
     for o, m in amodal_masks.items():
         amodal[o] = int(np.count_nonzero(m))
     if not rays.pinhole:
@@ -386,58 +421,61 @@ def render_view(
 
     # --- classification, geometry -----------------------------------------------------
     zflat, pflat = zbuf.reshape(-1), pid.reshape(-1)
-    valid_flat = np.broadcast_to(rays.valid, (H, W)).reshape(-1)
-    box_idx = np.flatnonzero(pflat >= 0)
-    finite = np.isfinite(zflat)
-    ground_idx = np.flatnonzero(finite & (pflat < 0))
-    sky_idx = np.flatnonzero(~finite & valid_flat)
-    owner_flat = np.full(HW, -1, np.int32)
-    owner_flat[box_idx] = owner[pflat[box_idx]]
-    surface = np.zeros(HW, np.uint8)
-    surface[ground_idx] = 1
-    surface[box_idx] = np.where(owner_flat[box_idx] >= 0, 3, 2)
+    finite = np.isfinite(zflat)  # box pixels are always finite
+    is_box = pflat >= 0
+    box_idx = np.flatnonzero(is_box)
+    ground_idx = np.flatnonzero(finite & ~is_box)
+    # Per-primitive tables indexed by pid + 1 (entry 0: no primitive, i.e. ground or sky).
+    pid1 = pflat + 1
+    owner_flat = np.concatenate([[-1], owner]).astype(np.int32).take(pid1)
+    surface = np.concatenate([[1], np.where(owner >= 0, 3, 2)]).astype(np.uint8).take(pid1)
+    surface *= finite  # sky (and fisheye pixels without a ray): 0
     t_flat = np.where(finite, zflat, np.float32(0.0))
-    norm = np.broadcast_to(rays.norm, (H, W)).reshape(-1).astype(np.float32)
-    distance = t_flat * norm
-    depth = t_flat * np.broadcast_to(rays.dz, (H, W)).reshape(-1).astype(np.float32)
+    distance = t_flat * rays.px_norm
+    depth = t_flat.copy() if rays.px_dz64 is None else t_flat * rays.px_dz64
     if not rays.pinhole:
         depth = np.maximum(depth, 0.0)
 
     # --- shading ------------------------------------------------------------------------
+    # Colours are planar, (3, pixels): per-channel rows are contiguous, which is several times
+    # faster in numpy than the columns of an (pixels, 3) array. Each group of pixels (sky,
+    # ground, boxes) is quantised on its own (cv2.convertScaleAbs: round(255 exposure colour),
+    # saturated) and written into the uint8 planes of the image.
     L = lit.sun
     L_cam = np.array([ct * L[0] - st * L[2], L[1], st * L[0] + ct * L[2]])
-    colour = np.zeros((HW, 3), np.float32)
+    alpha = 255.0 * lit.exposure
+    planes = np.zeros((3, HW), np.uint8)
+
+    def put(idx, colour):
+        """Quantises planar colours of the pixels ``idx`` (a slice or indices) into the image."""
+        quantised = cv2.convertScaleAbs(colour, alpha=alpha)
+        for c in range(3):  # row by row: faster than one 2D fancy assignment
+            planes[c, idx] = quantised[c]
+
     refl = np.zeros(HW, np.float32)
-    if sky_idx.size:
-        clouds = _textures(scene.seed)[1]
-        if rays.pinhole and H >= 4 * _SKY_FACTOR and W >= 4 * _SKY_FACTOR:
-            # The sky is smooth: shade it on a coarse grid and upsample bilinearly.
-            coarse = _sky_rays(rig)
-            Hc, Wc = coarse.valid.shape
-            rows = coarse.dy.shape[0]
-            small = np.empty((Hc, Wc, 3), np.float32)
-            small[:] = lit.sky_horizon.astype(np.float32)
-            small[:rows] = _sky_colour(
-                coarse, np.arange(rows * Wc), Wc, ct, st, lit, clouds
-            ).reshape(rows, Wc, 3)
-            full = cv2.resize(
-                small, (Wc * _SKY_FACTOR, Hc * _SKY_FACTOR), interpolation=cv2.INTER_LINEAR
-            )
-            colour[sky_idx] = full[:H, :W].reshape(-1, 3)[sky_idx]
-        else:
-            colour[sky_idx] = _sky_colour(rays, sky_idx, W, ct, st, lit, clouds)
+    clouds = _textures(scene.seed)[1]
+    if rays.pinhole and H >= 4 * _SKY_FACTOR and W >= 4 * _SKY_FACTOR:
+        if not finite.all():
+            # The sky image over the rows where there can be sky; ground and box pixels there
+            # are overwritten below.
+            sky = _coarse_sky(rig, ct, st, lit, clouds)
+            put(slice(0, sky.shape[1]), sky)
+    else:
+        sky_idx = np.flatnonzero(~finite & np.broadcast_to(rays.valid, (H, W)).reshape(-1))
+        if sky_idx.size:
+            put(sky_idx, _sky_colour(rays, sky_idx, ct, st, lit, clouds))
     if ground_idx.size:
-        colour[ground_idx], refl[ground_idx] = _shade_ground(
+        col, refl[ground_idx] = _shade_ground(
             scene, rig, rays, ground_idx, zflat, distance, casters, L_cam, ct, st, pos
         )
+        put(ground_idx, col)
     if box_idx.size:
         # Sorted by material, so that each material's code works on a contiguous slice.
-        mat_px = prims.material[todo][pflat[box_idx]].astype(np.uint8)
+        mat_px = np.concatenate([[0], prims.material[todo]]).astype(np.uint8).take(pid1[box_idx])
         order = np.argsort(mat_px, kind="stable")
         box_idx = box_idx[order]
-        colour[box_idx], refl[box_idx] = _shade_boxes(
+        col, refl[box_idx] = _shade_boxes(
             scene,
-            rig,
             rays,
             box_idx,
             mat_px[order],
@@ -450,7 +488,8 @@ def render_view(
             sin_y,
             L_cam,
         )
-    image = cv2.convertScaleAbs(colour.reshape(H, W, 3), alpha=255.0 * lit.exposure)
+        put(box_idx, col)
+    image = cv2.merge([planes[c].reshape(H, W) for c in range(3)])
     if not rays.pinhole:
         image[~rays.valid] = 0
 
@@ -490,77 +529,138 @@ def render_view(
 
 
 def _shade_ground(scene, rig, rays, idx, zflat, distance, casters, L_cam, ct, st, pos):
-    """Colour ``(N, 3)`` (fogged) and albedo luminance ``(N,)`` of ground pixels ``idx``."""
+    """Colour ``(3, N)`` (fogged) and albedo luminance ``(N,)`` of ground pixels ``idx``."""
     lit = scene.lighting
     f32 = np.float32
-    W = rig.width
-    tex_fine, tex_coarse = _textures(scene.seed)
-    dx, dy, dz, n = _ray_at(rays, idx, W)
-    t = zflat[idx]
-    albedo = _ground_albedo(scene, rays, dx, dy, dz, n, t, ct, st, pos, tex_fine, tex_coarse)
+    colour = np.empty((3, idx.size), f32)
+    for part in _chunks(idx.size):
+        colour[:, part] = _ground_albedo(scene, rays, idx[part], zflat, ct, st, pos)
+    refl = colour.mean(0)
     sun = f32(max(-L_cam[1], 0.0))
     if lit.shadows and lit.sun[1] < -1e-3 and casters[0].shape[0]:
-        shadow = np.zeros((rig.height, W), f32)
-        _ground_shadows(shadow, *casters, rays, rig, L_cam, scene.mount_height)
-        light = sun * (f32(1.0) - shadow.reshape(-1)[idx])
+        shadow = np.zeros((rig.height, rig.width), f32)
+        ground = np.zeros(shadow.size, bool)
+        ground[idx] = True
+        _ground_shadows(shadow, ground, *casters, rays, rig, L_cam, scene.mount_height)
+        light = f32(1.0) - shadow.reshape(-1)[idx]
+        light *= sun
     else:
         light = np.full(idx.size, sun, f32)
-    fog = np.exp(-distance[idx] * f32(1.0 / lit.fog_distance))
-    out = np.empty((idx.size, 3), f32)
+    irr = np.empty_like(light)
     for c in range(3):
-        # (albedo * (ambient + sun * light) - horizon) * fog + horizon
-        h = f32(lit.sky_horizon[c])
-        out[:, c] = (
-            albedo[:, c] * (f32(lit.ambient[c]) + f32(lit.sun_color[c]) * light) - h
-        ) * fog + h
-    return out, albedo.mean(-1)
+        # albedo * (ambient + sun * light), in place
+        np.multiply(light, f32(lit.sun_color[c]), out=irr)
+        irr += f32(lit.ambient[c])
+        colour[c] *= irr
+    _fog(colour, distance[idx], lit)
+    return colour, refl
 
 
-def _shade_boxes(
-    scene, rig, rays, idx, mat, pflat, zflat, distance, prims, center, cos_y, sin_y, L_cam
-):
-    """Colour ``(N, 3)`` (fogged) and albedo luminance ``(N,)`` of box pixels ``idx``."""
+_SHADE_CHUNK = 16384  # pixels textured at a time, see _chunks
+
+
+def _chunks(n: int) -> list[slice]:
+    """Slices of at most ``_SHADE_CHUNK`` of ``n`` pixels.
+
+    The per-pixel texturing runs chunk by chunk (each pixel's result is independent of the
+    others, so chunking changes nothing): that bounds the working set of its temporaries to a
+    few MB, which stays in cache and is reused by the allocator instead of being returned to
+    the system and faulted in again, for a little Python overhead per chunk.
+    """
+    return [slice(i, min(i + _SHADE_CHUNK, n)) for i in range(0, n, _SHADE_CHUNK)]
+
+
+def _shade_boxes(scene, rays, idx, mat, pflat, zflat, distance, prims, center, cos_y, sin_y, L_cam):
+    """Colour ``(3, N)`` (fogged) and albedo luminance ``(N,)`` of box pixels ``idx``.
+
+    ``prims`` (and ``center``, ``cos_y``, ``sin_y``) are the boxes that ``pflat`` indexes;
+    ``mat`` are the pixels' materials, sorted.
+    """
+    f32 = np.float32
+    # Per-box and per-face tables, then the pixels chunk by chunk (each chunk stays sorted).
+    tables = (
+        _face_tables(cos_y, sin_y, prims.half, L_cam, scene.lighting),
+        prims.seed.astype(f32),
+        prims.colour.T.astype(f32),
+    )
+    colour = np.empty((3, idx.size), f32)
+    refl = np.empty(idx.size, f32)
+    for part in _chunks(idx.size):
+        colour[:, part], refl[part] = _shade_box_pixels(
+            scene, rays, idx[part], mat[part], pflat, zflat, distance, prims, center, cos_y,
+            sin_y, *tables,
+        )  # fmt: skip
+    return colour, refl
+
+
+def _shade_box_pixels(
+    scene, rays, idx, mat, pflat, zflat, distance, prims, center, cos_y, sin_y, ft, box_seed,
+    box_colour,
+):  # fmt: skip
+    """:func:`_shade_boxes` of one chunk of pixels, given the face tables (:func:`_face_tables`)
+    and the boxes' float32 seeds and planar colours ``(3, B)``.
+
+    Per-pixel temporaries are released as soon as they are used: large short-lived arrays cost
+    page faults as well as memory traffic.
+    """
     lit = scene.lighting
     f32 = np.float32
-    dx, dy, dz, n = _ray_at(rays, idx, rig.width)
     k = pflat[idx]
-    col, alb = _box_shading(
-        prims,
-        k,
-        mat,
-        zflat[idx],
-        dx,
-        dy,
-        dz,
-        n,
-        center,
-        cos_y,
-        sin_y,
-        L_cam,
-        lit,
-        rays.focal,
-        _textures(scene.seed)[0],
-    )
-    fog = np.exp(-distance[idx] * f32(1.0 / lit.fog_distance))
-    for c in range(3):
-        h = f32(lit.sky_horizon[c])
-        col[:, c] = (col[:, c] - h) * fog + h
-    return col, alb
+    t = zflat[idx]
+    dx, dy, dz, n = _ray_at(rays, idx)
+    face, a, b = _box_faces(k, t, dx, dy, dz, center, prims.half, cos_y, sin_y)
+    # Per-face constants (normal, extents, irradiance), gathered by box and face.
+    key = k * 6 + face
+    # Footprint of one pixel on the face: distance / focal over sqrt(cos incidence).
+    cosi = ft["nxc"].take(key) * dx
+    cosi += ft["nly"].take(key) * dy
+    cosi += ft["nzc"].take(key) * dz
+    np.abs(cosi, out=cosi)
+    cosi /= n
+    np.maximum(cosi, 0.05, out=cosi)
+    fp = t * n
+    fp /= f32(rays.focal)
+    fp /= np.sqrt(cosi, out=cosi)
+    np.maximum(fp, 1e-3, out=fp)
+    del t, dx, dy, dz, n, cosi
+    seed = box_seed.take(k)
+    albedo = np.take(box_colour, k, axis=1)  # planar (3, N)
+    # Noise on structures only (materials >= MAT_BUILDING, the tail of the sorted pixels);
+    # road users are smooth paint and cloth.
+    noise = np.zeros(k.size, f32)
+    i0 = int(np.searchsorted(mat, np.uint8(sc.MAT_BUILDING)))
+    if i0 < k.size:
+        st_ = slice(i0, None)
+        noise[st_] = _textures(scene.seed)[0].sample(
+            a[st_] * f32(20.0) + seed[st_] + face[st_].astype(f32) * f32(37.0),
+            b[st_] * f32(20.0) + f32(0.5) * seed[st_],
+            fp[st_] * f32(20.0),
+        )
+        albedo[:, st_] *= 1.0 + 0.04 * noise[st_]  # elsewhere the factor is 1
+    # Face coordinates: (a, b) metres from the face centre, (an, bn) in [0, 1].
+    ha, hb = ft["ha"].take(key), ft["hb"].take(key)
+    an = _unit(a, ha)
+    bn = _unit(b, hb)
+    emission = _materials(albedo, mat, k, face, an, bn, a, b, ha, hb, noise, fp, seed, box_seed)
+    del face, an, bn, a, b, ha, hb, noise, fp, seed
+    refl = albedo.mean(0)
+    # Shading (in place: the albedo becomes the colour), emission, then fog towards the
+    # horizon colour.
+    colour = albedo
+    for ch in range(3):
+        colour[ch] *= ft["irr"][ch].take(key)
+    for sel, mask, value in emission:
+        view = colour[:, sel]
+        view[:, mask] += value
+    _fog(colour, distance[idx], lit)
+    return colour, refl
 
 
-def _ray_at(rays: _Rays, idx: np.ndarray, W: int):
-    """float32 ray components and norms ``(N,)`` of flat pixel indices."""
-    if rays.pinhole:
-        v, u = np.divmod(idx, W)
-        dx = rays.dx1[u]
-        dy = rays.dy1[v]
-        dz = np.ones(idx.size, np.float32)
-        n = np.sqrt(dx * dx + dy * dy + 1.0)
-        return dx, dy, dz, n
-    dx = rays.dx.reshape(-1)[idx].astype(np.float32)
-    dy = rays.dy.reshape(-1)[idx].astype(np.float32)
-    dz = rays.dz.reshape(-1)[idx].astype(np.float32)
-    return dx, dy, dz, np.sqrt(dx * dx + dy * dy + dz * dz)
+def _ray_at(rays: _Rays, idx: np.ndarray):
+    """float32 ray components and norms ``(N,)`` of flat pixel indices (``dz``: the scalar 1
+    for the pinhole)."""
+    dz = rays.px_dz if rays.pinhole else rays.px_dz[idx]
+    return rays.px_dx[idx], rays.px_dy[idx], dz, rays.px_n[idx]
 
 
 def _ragged_slabs(rays, center, half, cos_y, sin_y, win):
@@ -610,11 +710,12 @@ def _ragged_slabs(rays, center, half, cos_y, sin_y, win):
     )
 
 
-def _batched_pass(sel, win, slabs, owner, zbuf, pid, amodal, W):
+def _batched_pass(sel, win, slabs, owner, obj_win, zbuf, pid, amodal, W):
     """Ray-casts many small boxes at once over (pixel, box) pairs (pinhole only).
 
     Depth resolution with ``np.minimum.at`` gives the same z-buffer as drawing the boxes one by
-    one; amodal pixel counts are per object over the union of its parts.
+    one; amodal pixel counts are per object over the union of its parts (``obj_win``: the
+    objects' windows, each of at most ``_BATCH_AREA`` pixels for the objects batched here).
     """
     colptr, rowptr, tn_xz, tf_xz, tn_y, tf_y = slabs
     r, c, box = _window_pairs(win, sel)
@@ -624,7 +725,8 @@ def _batched_pass(sel, win, slabs, owner, zbuf, pid, amodal, W):
     tf = np.minimum(tf_xz[ci], tf_y[ri])
     hit = (tn <= tf) & (tn > _NEAR)
     box, tn = box[hit], tn[hit]
-    px = (win[box, 0] + r[hit]) * W + win[box, 2] + c[hit]
+    v, u = win[box, 0] + r[hit], win[box, 2] + c[hit]
+    px = v * W + u
     zflat, pflat = zbuf.reshape(-1), pid.reshape(-1)
     np.minimum.at(zflat, px, tn)
     won = tn == zflat[px]
@@ -632,8 +734,19 @@ def _batched_pass(sel, win, slabs, owner, zbuf, pid, amodal, W):
     o = owner[box]
     mine = o >= 0
     if mine.any():
-        keys = np.unique(o[mine].astype(np.int64) * zflat.size + px[mine])
-        amodal += np.bincount(keys // zflat.size, minlength=amodal.size)
+        # Distinct pixels per object: mark them in the concatenated windows of the objects
+        # present, then count the marks of each window.
+        o, v, u = o[mine], v[mine], u[mine]
+        ov0, ov1, ou0, ou1 = obj_win.T
+        width = np.maximum(ou1 - ou0, 0)
+        present = np.zeros(amodal.size, bool)
+        present[o] = True
+        area = np.maximum(ov1 - ov0, 0) * width * present
+        start = np.concatenate([[0], np.cumsum(area)])
+        mark = np.zeros(int(start[-1]), bool)
+        mark[start[o] + (v - ov0[o]) * width[o] + (u - ou0[o])] = True
+        marked = np.concatenate([[0], np.cumsum(mark)])
+        amodal += marked[start[1:]] - marked[start[:-1]]
 
 
 def _slab_2d(rays, center, half, c, s, v0, v1, u0, u1):
@@ -713,14 +826,32 @@ def _uclip(x, lo, hi):
     return np.minimum(np.maximum(x, lo), hi)
 
 
+def _clip_(x, lo, hi):
+    """In-place :func:`_uclip` of a fresh temporary; returns it."""
+    np.maximum(x, lo, out=x)
+    return np.minimum(x, hi, out=x)
+
+
+# The texture helpers below work in place on their own temporaries: on arrays of tens of
+# thousands of pixels, fresh allocations cost page faults as well as memory traffic.
 def _band(x, lo, hi, fp):
     """Box-filtered indicator of ``lo <= x < hi`` with filter width ``fp``."""
-    return _uclip((np.minimum(x + 0.5 * fp, hi) - np.maximum(x - 0.5 * fp, lo)) / fp, 0.0, 1.0)
+    h = 0.5 * fp
+    top = x + h
+    np.minimum(top, hi, out=top)
+    np.subtract(x, h, out=h)
+    np.maximum(h, lo, out=h)
+    top -= h
+    top /= fp
+    return _clip_(top, 0.0, 1.0)
 
 
 def _step(x, edge, fp):
     """Box-filtered indicator of ``x >= edge``."""
-    return _uclip((x - edge) / fp + 0.5, 0.0, 1.0)
+    out = x - edge
+    out /= fp
+    out += 0.5
+    return _clip_(out, 0.0, 1.0)
 
 
 def _pulse(x, period, lo, hi, fp):
@@ -733,21 +864,62 @@ def _pulse(x, period, lo, hi, fp):
     width, inv = f32(hi - lo), f32(1.0 / period)
 
     def integral(y):
-        n = np.floor(y * inv)
-        r = y - n * f32(period) - f32(lo)
-        return n * width + np.minimum(np.maximum(r, f32(0.0)), width)
+        """``floor(y / period) width + clip(y mod period - lo, 0, width)``; overwrites y."""
+        n = y * inv
+        np.floor(n, out=n)
+        r = n * f32(period)
+        np.subtract(y, r, out=y)
+        y -= f32(lo)
+        _clip_(y, f32(0.0), width)
+        n *= width
+        n += y
+        return n
 
     h = f32(0.5) * fp
-    return np.minimum((integral(x + h) - integral(x - h)) / fp, f32(1.0))
+    out = integral(x + h)
+    out -= integral(np.subtract(x, h, out=h))
+    out /= fp
+    return np.minimum(out, f32(1.0), out=out)
 
 
 def _lerp(a, b, w):
-    """``a + (b - a) w``: colours ``(N, 3)`` or ``(3,)``, weights ``(N,)``."""
-    return a + (b - a) * w[:, None]
+    """``a + (b - a) w``: planar colours ``(3, N)`` or ``(3,)``, weights ``(N,)``; ``(3, N)``."""
+    a = a if a.ndim == 2 else a[:, None]
+    b = b if b.ndim == 2 else b[:, None]
+    return a + (b - a) * w
 
 
-def _sky_colour(rays, idx, W, ct, st, lit, tex):
-    dx, dy, dz, n = _ray_at(rays, idx, W)
+def _coarse_sky(rig, ct, st, lit, tex):
+    """The sky of the top rows of the image, planar ``(3, rows * W)``: shaded on a coarse grid,
+    upsampled bilinearly.
+
+    The sky is smooth, so ``_SKY_FACTOR`` times coarser loses nothing. The coarse grid holds the
+    rows down to one past the horizon and one row of horizon colour under them; the upsampled
+    rows returned are those that interpolate within it (``cv2.resize`` gives them the values
+    of a full-height resize), which include every row where sky can be seen (the pinhole's
+    rows below the horizon all see the ground).
+    """
+    H, W = rig.height, rig.width
+    f = _SKY_FACTOR
+    coarse = _sky_rays(rig)
+    Hc, Wc = coarse.valid.shape
+    rows = coarse.dy.shape[0]
+    small = _sky_colour(coarse, np.arange(rows * Wc), ct, st, lit, tex).reshape(3, rows, Wc)
+    Hs = min(rows + 1, Hc)
+    top = H if Hs == Hc else min(H, f * Hs - 2)  # rows not touching the crop's lower border
+    out = np.empty((3, top * W), np.float32)
+    plane = np.empty((Hs, Wc), np.float32)
+    for c in range(3):
+        plane[:rows] = small[c]
+        plane[rows:] = np.float32(lit.sky_horizon[c])
+        full = cv2.resize(plane, (Wc * f, Hs * f), interpolation=cv2.INTER_LINEAR)
+        out[c] = full[:top, :W].reshape(-1)
+    return out
+
+
+def _sky_colour(rays, idx, ct, st, lit, tex):
+    """Planar sky colour ``(3, N)`` of the rays ``idx``."""
+    dx, dy, dz, n = _ray_at(rays, idx)
     elev = _uclip(-dy / n, 0.0, 1.0)
     col = _lerp(
         lit.sky_horizon.astype(np.float32), lit.sky_zenith.astype(np.float32), np.sqrt(elev)
@@ -762,8 +934,16 @@ def _sky_colour(rays, idx, W, ct, st, lit, tex):
     return _lerp(col, np.full(3, 0.95, np.float32), 0.6 * cloud).astype(np.float32)
 
 
-def _ground_albedo(scene, rays, dx, dy, dz, n, t, ct, st, pos, tex_fine, tex_coarse):
-    """Albedo ``(N, 3)`` float32 of ground pixels: road, markings, kerbs, sidewalk, verge.
+def _where_positive(w):
+    """Pixels where the weight ``w`` is positive: ``slice(None)`` when that is all of them
+    (a view instead of a gather), else their indices."""
+    pos = w > 0
+    return slice(None) if pos.all() else np.flatnonzero(pos)
+
+
+def _ground_albedo(scene, rays, idx, zflat, ct, st, pos):
+    """Planar albedo ``(3, N)`` float32 of ground pixels ``idx``: road, markings, kerbs, sidewalk,
+    verge.
 
     The cross-section is split in three zones by ``|d|`` (carriageway, kerb + sidewalk, verge);
     each pixel evaluates the patterns of the zones its footprint touches, and zone boundaries are
@@ -771,18 +951,36 @@ def _ground_albedo(scene, rays, dx, dy, dz, n, t, ct, st, pos, tex_fine, tex_coa
     """
     road = scene.road
     f32 = np.float32
+    tex_fine, tex_coarse = _textures(scene.seed)
+    dx, dy, dz, n = _ray_at(rays, idx)
+    t = zflat[idx]
+    # World position of the hit in float32 (the road lookup and the textures use float32).
     xc, zc = t * dx, t * dz
-    X = ct * xc + st * zc + pos[0]
-    Z = -st * xc + ct * zc + pos[2]
+    X = f32(ct) * xc
+    X += f32(st) * zc
+    X += f32(pos[0])
+    Z = f32(-st) * xc
+    Z += f32(ct) * zc
+    Z += f32(pos[2])
+    del xc, zc
     # Footprint of one pixel on the ground (geometric mean of the two axes), metres.
-    fp = np.maximum((t * n / f32(rays.focal)) / np.sqrt(np.maximum(dy / n, f32(0.02))), f32(1e-3))
+    fp = t * n
+    fp /= f32(rays.focal)
+    q = dy / n
+    np.maximum(q, f32(0.02), out=q)
+    fp /= np.sqrt(q, out=q)
+    np.maximum(fp, f32(1e-3), out=fp)
+    del dx, dy, dz, n, t, q
     s, d = road.sd(X, Z)
-    ad = np.abs(d)
+    # Road coordinates in float32 like the rest (the lookup interpolates in float64).
+    s = s.astype(f32, copy=False)
+    ad = np.abs(d).astype(f32, copy=False)
     left = d < 0
+    del d
     fine = tex_fine.sample(X * f32(25.0), Z * f32(25.0), fp * f32(25.0))
-    # Large patches (5-20 m): a smooth analytic field, cheaper than a second noise lookup and
-    # free of aliasing at these scales.
+    # Large patches (5-20 m): a second, coarser noise tile.
     coarse = tex_coarse.sample(X * f32(1.25) + f32(31.0), Z * f32(1.25) + f32(17.0), fp * f32(1.25))
+    del X, Z
 
     def side(f, sel=slice(None)):
         a, b = f32(f(0)), f32(f(1))
@@ -791,18 +989,33 @@ def _ground_albedo(scene, rays, dx, dy, dz, n, t, ct, st, pos, tex_fine, tex_coa
     kerb0 = side(road.kerb_start)
     verge0 = side(road.verge_start)
     half = f32(road.half_width)
-    col = np.zeros((s.size, 3), f32)
+    col = np.zeros((3, s.size), f32)
 
-    def add(sel, weight, brightness, tint):
+    def add(zone, weight, brightness, tint):
+        """Adds ``weight * brightness * tint`` to the zone's planar colour ``(3, n)``."""
         g = (weight * brightness).astype(f32)
         for c in range(3):
-            col[sel, c] += g * f32(tint[c])
+            zone[c] += g * f32(tint[c])
+
+    def commit(sel, zone, first=False):
+        """Adds a zone's colour to its pixels (the first zone: assigns, as col is 0 there)."""
+        if isinstance(sel, slice):
+            if first:
+                col[:, sel] = zone
+            else:
+                col[:, sel] += zone
+        else:
+            for c in range(3):
+                if first:
+                    col[c, sel] = zone[c]
+                else:
+                    col[c, sel] += zone[c]
 
     # --- carriageway: asphalt, bike lanes, markings (weight: 1 - kerb coverage).
     w_road = f32(1.0) - _step(ad, kerb0, fp)
-    sel = np.flatnonzero(w_road > 0)
-    if sel.size:
-        a_, s_, f_, fn, co = ad[sel], s[sel], fp[sel], fine[sel], coarse[sel]
+    sel = _where_positive(w_road)
+    a_, s_, f_, fn, co = ad[sel], s[sel], fp[sel], fine[sel], coarse[sel]
+    if a_.size:
         w = w_road[sel]
         layers = [(None, f32(scene.asphalt_tone) * (1.0 + 0.12 * fn + 0.10 * co), (1.0, 1.0, 1.03))]
         bike_w = side(lambda i: road.sides[i].bike, sel)
@@ -814,55 +1027,70 @@ def _ground_albedo(scene, rays, dx, dy, dz, n, t, ct, st, pos, tex_fine, tex_coa
                     (0.45, 0.22, 0.2),
                 )
             )
-        dash = _pulse(s_, 9.0, 0.0, 3.0, f_)
-        mark = _band(a_, 0.0, 0.07, f_) * dash if road.lanes == 1 else _band(a_, 0.05, 0.17, f_)
+        # Dashed lines (the centre line of a one-lane road, else the lane lines), 3 m in 9 m:
+        # max_k(band_k * dash) = max_k(band_k) * dash (dash >= 0, rounding is monotonic), so the
+        # dash pattern is only evaluated where some dashed band is non-zero.
+        dashed = _band(a_, 0.0, 0.07, f_) if road.lanes == 1 else np.zeros_like(a_)
         for k in range(1, road.lanes):
             lane = f32(k * road.lane_width)
-            mark = np.maximum(mark, _band(a_, lane - 0.07, lane + 0.07, f_) * dash)
+            np.maximum(dashed, _band(a_, lane - 0.07, lane + 0.07, f_), out=dashed)
+        on = np.flatnonzero(dashed > 0)
+        dashed[on] *= _pulse(s_[on], 9.0, 0.0, 3.0, f_[on])
+        mark = dashed if road.lanes == 1 else np.maximum(_band(a_, 0.05, 0.17, f_), dashed)
         mark = np.maximum(mark, _band(a_, half - 0.22, half - 0.07, f_))
         if road.sides[0].bike > 0 or road.sides[1].bike > 0:
             mark = np.maximum(
                 mark, _band(a_, half + bike_w - 0.12, half + bike_w, f_) * (bike_w > 0)
             )
         layers.append((f32(0.9) * mark, 1.0 + 0.05 * fn, (0.85, 0.85, 0.82)))
+        zone = np.zeros((3, a_.size), f32)
         remaining = w
         for alpha, brightness, tint in reversed(layers):
             if alpha is None:
-                add(sel, remaining, brightness, tint)
+                add(zone, remaining, brightness, tint)
             else:
-                add(sel, remaining * alpha, brightness, tint)
+                add(zone, remaining * alpha, brightness, tint)
                 remaining = remaining * (f32(1.0) - alpha)
+        commit(sel, zone, first=True)
     # --- kerb and sidewalk (weight: kerb coverage - verge coverage).
     w_verge = _step(ad, verge0, fp)
     w_side = _step(ad, kerb0, fp) - w_verge
-    sel = np.flatnonzero(w_side > 0)
-    if sel.size:
-        a_, s_, f_, fn, co = ad[sel], s[sel], fp[sel], fine[sel], coarse[sel]
+    sel = _where_positive(w_side)
+    a_, s_, f_, fn, co = ad[sel], s[sel], fp[sel], fine[sel], coarse[sel]
+    if a_.size:
         walk0 = side(road.sidewalk_start, sel)
         a_walk = _step(a_, walk0, f_)
         kerb = 0.55 * (1.0 - 0.25 * _pulse(s_, 1.0, 0.0, 0.04, f_)) * (1.0 + 0.06 * fn)
         grout = np.maximum(_pulse(s_, 0.5, 0.0, 0.03, f_), _pulse(a_ - walk0, 0.5, 0.0, 0.03, f_))
         pave = 0.52 * (1.0 + 0.08 * fn + 0.06 * co) * (1.0 - 0.3 * grout)
         w = w_side[sel]
-        add(sel, w * (f32(1.0) - a_walk), kerb, (1.0, 1.0, 0.97))
-        add(sel, w * a_walk, pave, (1.0, 0.96, 0.9))
+        zone = np.zeros((3, a_.size), f32)
+        add(zone, w * (f32(1.0) - a_walk), kerb, (1.0, 1.0, 0.97))
+        add(zone, w * a_walk, pave, (1.0, 0.96, 0.9))
+        commit(sel, zone)
     # --- verge: grass with dirt patches.
-    sel = np.flatnonzero(w_verge > 0)
-    if sel.size:
-        dirt = _uclip(coarse[sel] * f32(0.6) + f32(0.4), f32(0.0), f32(1.0))
+    sel = _where_positive(w_verge)
+    co = coarse[sel]
+    if co.size:
+        dirt = _uclip(co * f32(0.6) + f32(0.4), f32(0.0), f32(1.0))
         bright = w_verge[sel] * (1.0 + 0.25 * fine[sel])
-        add(sel, bright, f32(1.0) - dirt, (0.20, 0.30, 0.11))
-        add(sel, bright, dirt, (0.36, 0.31, 0.24))
-    return _uclip(col, f32(0.0), f32(1.0))
+        zone = np.zeros((3, co.size), f32)
+        add(zone, bright, f32(1.0) - dirt, (0.20, 0.30, 0.11))
+        add(zone, bright, dirt, (0.36, 0.31, 0.24))
+        commit(sel, zone)
+    np.maximum(col, f32(0.0), out=col)
+    np.minimum(col, f32(1.0), out=col)
+    return col
 
 
-def _ground_shadows(shadow, half, center, yaw, rays, rig, L, mh):
+def _ground_shadows(shadow, ground, half, center, yaw, rays, rig, L, mh):
     """Accumulates sun-shadow coverage (0..1) of the ground from boxes (camera frame).
 
     A ground point is shadowed by a box when its ray towards the sun crosses the box (see
     :func:`_shadow_coverage`). The pixels tested for a box are the window of its shadow: the
-    rectangle of its 8 corners moved along the sun direction onto ``y = mh``. Values are only
-    meaningful on ground pixels.
+    rectangle of its 8 corners moved along the sun direction onto ``y = mh`` (for the many
+    small windows, only their ground pixels: ``ground`` is the flat mask of those). Values are
+    only meaningful on ground pixels.
     """
     corners = _corners(center, half, yaw)  # (S, 8, 3)
     lam = (mh - corners[..., 1]) / (-L[1])
@@ -903,33 +1131,47 @@ def _ground_shadows(shadow, half, center, yaw, rays, rig, L, mh):
     dlx = c * L[0] - s * L[2]
     dlz = s * L[0] + c * L[2]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        ix, iz, iy = 1.0 / dlx, 1.0 / dlz, 1.0 / L[1]
+        # |1 / dl| beyond 1e30 acts as infinity here; capped so that float32 keeps it finite.
+        ix = np.clip(1.0 / dlx, -1e30, 1e30)
+        iz = np.clip(1.0 / dlz, -1e30, 1e30)
+        iy = 1.0 / L[1]
         oly = mh - center[:, 1]
         y1, y2 = (-half[:, 1] - oly) * iy, (half[:, 1] - oly) * iy
         tny, tfy = np.minimum(y1, y2), np.maximum(y1, y2)
-        params = (center[:, 0], center[:, 2], half[:, 0], half[:, 2], c, s, ix, iz, tny, tfy)
+        # Per-box parameters of _shadow_coverage, float32 (as the ground points are).
+        params = np.stack(
+            [center[:, 0], center[:, 2], half[:, 0], half[:, 2], c, s, ix, iz, tny, tfy]
+        ).astype(np.float32)
         area = (win[:, 1] - win[:, 0]) * (win[:, 3] - win[:, 2])
         small = wok & (area <= _BATCH_AREA)
+        dx2 = rays.px_dx.reshape(H, W)
         for k in np.flatnonzero(wok & ~small):
             v0, v1, u0, u1 = (int(x) for x in win[k])
-            T = rays.t_ground[v0:v1, :] if rays.pinhole else rays.t_ground[v0:v1, u0:u1]
-            X = T * _sub(rays.dx, v0, v1, u0, u1)
-            Z = T * _sub(rays.dz, v0, v1, u0, u1)
-            cov = _shadow_coverage(X, Z, *(p_[k] for p_ in params))
+            if rays.pinhole:
+                T = rays.t_ground[v0:v1, :]
+                X, Z = T * rays.dx1[u0:u1], T
+            else:
+                T = rays.t_ground[v0:v1, u0:u1]
+                X = T * dx2[v0:v1, u0:u1]
+                Z = T * rays.px_dz.reshape(H, W)[v0:v1, u0:u1]
+            cov = _shadow_coverage(X, Z, *params[:, k])
             sw = shadow[v0:v1, u0:u1]
             np.maximum(sw, cov, out=sw)
         sel = np.flatnonzero(small)
         if sel.size:
             r, cidx, box = _window_pairs(win, sel)
             v, u = win[box, 0] + r, win[box, 2] + cidx
+            px = v * W + u
+            on = ground[px]
+            v, u, px, box = v[on], u[on], px[on], box[on]
             if rays.pinhole:
                 T = rays.t_ground[v, 0]
                 X, Z = T * rays.dx1[u], T
             else:
                 T = rays.t_ground[v, u]
-                X, Z = T * rays.dx[v, u], T * rays.dz[v, u]
-            cov = _shadow_coverage(X, Z, *(p_[box] for p_ in params)).astype(np.float32)
-            np.maximum.at(shadow.reshape(-1), v * W + u, cov)
+                X, Z = T * rays.px_dx[px], T * rays.px_dz[px]
+            cov = _shadow_coverage(X, Z, *np.take(params, box, axis=1))
+            np.maximum.at(shadow.reshape(-1), px, cov)
 
 
 def _shadow_coverage(X, Z, cx, cz, hx, hz, c, s, ix, iz, tny, tfy):
@@ -937,7 +1179,8 @@ def _shadow_coverage(X, Z, cx, cz, hx, hz, c, s, ix, iz, tny, tfy):
 
     The coverage is the chord of the point's shadow ray through the box (metres along the ray,
     clipped to the part towards the sun) divided by a 0.12 m penumbra, at most 1. Broadcasts:
-    box parameters may be scalars (one box) or arrays matching ``X`` (point-box pairs).
+    box parameters may be scalars (one box) or arrays matching ``X`` (point-box pairs); all
+    float32.
     """
     rx, rz = X - cx, Z - cz
     olx = c * rx - s * rz
@@ -946,86 +1189,124 @@ def _shadow_coverage(X, Z, cx, cz, hx, hz, c, s, ix, iz, tny, tfy):
     z1, z2 = (-hz - olz) * iz, (hz - olz) * iz
     tn = np.maximum(np.maximum(np.minimum(x1, x2), np.minimum(z1, z2)), np.maximum(tny, 0.0))
     tf = np.minimum(np.minimum(np.maximum(x1, x2), np.maximum(z1, z2)), tfy)
-    return _uclip((tf - tn) * (1.0 / 0.12), 0.0, 1.0).astype(np.float32)
+    tf -= tn
+    tf *= np.float32(1.0 / 0.12)
+    return _clip_(tf, 0.0, 1.0)
 
 
 def _window_pairs(win, sel):
-    """(row, column, box) of every pixel of the windows ``win[sel]`` (relative coordinates)."""
+    """(row, column, box) of every pixel of the windows ``win[sel]`` (relative coordinates),
+    window by window in row-major order; built from runs (``np.repeat``), without divisions."""
     heights = win[sel, 1] - win[sel, 0]
     widths = win[sel, 3] - win[sel, 2]
-    areas = heights * widths
-    start = np.concatenate([[0], np.cumsum(areas)[:-1]])
-    pj = np.repeat(np.arange(sel.size), areas)
-    local = np.arange(int(areas.sum())) - start[pj]
-    wj = widths[pj]
-    r = local // wj
-    return r, local - r * wj, sel[pj]
+    row_box = np.repeat(np.arange(sel.size), heights)  # window of each row of pixels
+    row_start = np.cumsum(heights) - heights
+    row_width = widths[row_box]
+    first = np.cumsum(row_width) - row_width  # first pixel of each row
+    r = np.repeat(np.arange(row_box.size) - row_start[row_box], row_width)
+    c = np.arange(int(row_width.sum())) - np.repeat(first, row_width)
+    return r, c, np.repeat(sel, heights * widths)
 
 
-def _box_shading(prims, k, mat, t, dx, dy, dz, n, center, cos_y, sin_y, L_cam, lit, focal, tex):
-    """Shaded colour ``(N, 3)`` (before fog) and albedo luminance ``(N,)`` of box pixels.
+def _face_tables(cos_y, sin_y, half, L_cam, lit):
+    """Per-face constants of boxes, float32 ``(B * 6,)`` each, entry ``6 j + face``.
 
-    ``k`` indexes ``prims`` (and ``center``, ``cos_y``, ``sin_y``); ``mat`` are the pixels'
-    materials, sorted.
+    Face ``2 axis + (coordinate < 0)`` of box ``j`` has the camera-frame normal
+    ``R_y(yaw) e_axis sign``, the face half extents ``ha`` (along ``a``) and ``hb`` (along
+    ``b``) and, since the lighting is directional, one irradiance per channel (sun and sky
+    dome).
     """
     f32 = np.float32
-    # One gather of every per-box parameter: rows of a (12, B) table, columns picked by k.
-    table = np.concatenate(
-        [cos_y[None], sin_y[None], center.T, prims.half.T, prims.seed[None], prims.colour.T]
-    ).astype(f32)
-    g = np.take(table, k, axis=1)
-    c, s = g[0], g[1]
-    rx = t * dx - g[2]
-    ry = t * dy - g[3]
-    rz = t * dz - g[4]
-    lx = c * rx - s * rz
-    lz = s * rx + c * rz
-    half = g[5:8]
-    ax_ = np.abs(lx) / half[0]
-    ay_ = np.abs(ry) / half[1]
-    az_ = np.abs(lz) / half[2]
-    axis = np.where((ax_ >= ay_) & (ax_ >= az_), 0, np.where(ay_ >= az_, 1, 2))
-    coord = np.where(axis == 0, lx, np.where(axis == 1, ry, lz))
-    sign = np.where(coord >= 0, f32(1.0), f32(-1.0))
-    face = (2 * axis + (sign < 0)).astype(np.int8)
-    # Normal in the camera frame: the box axis e_axis * sign rotated by the yaw.
-    nlx = np.where(axis == 0, sign, f32(0.0))
-    nly = np.where(axis == 1, sign, f32(0.0))
-    nlz = np.where(axis == 2, sign, f32(0.0))
+    c = cos_y.astype(f32)[:, None]
+    s = sin_y.astype(f32)[:, None]
+    h = half.astype(f32)
+    axis = np.arange(6) // 2
+    sign = np.where(np.arange(6) % 2 == 0, f32(1.0), f32(-1.0))
+    nlx = np.where(axis == 0, sign, f32(0.0))[None, :]
+    nly = np.where(axis == 1, sign, f32(0.0))[None, :]
+    nlz = np.where(axis == 2, sign, f32(0.0))[None, :]
     nxc = c * nlx + s * nlz
     nzc = -s * nlx + c * nlz
-    # Face coordinates: (a, b) metres from the face centre, (an, bn) in [0, 1].
-    a = np.where(axis == 0, lz, lx)
-    b = np.where(axis == 1, lz, ry)
-    ha = np.where(axis == 0, half[2], half[0])
-    hb = np.where(axis == 1, half[2], half[1])
-    an = _uclip((a + ha) / (2 * ha), 0.0, 1.0)
-    bn = _uclip((b + hb) / (2 * hb), 0.0, 1.0)
-    cosi = np.abs(nxc * dx + nly * dy + nzc * dz) / n
-    fp = np.maximum((t * n / f32(focal)) / np.sqrt(np.maximum(cosi, 0.05)), 1e-3)
-    seed = g[8]
-    # Noise on structures only (materials >= MAT_BUILDING, the tail of the sorted pixels);
-    # road users are smooth paint and cloth.
-    noise = np.zeros(k.size, f32)
-    i0 = int(np.searchsorted(mat, sc.MAT_BUILDING))
-    if i0 < k.size:
-        st_ = slice(i0, None)
-        noise[st_] = tex.sample(
-            a[st_] * f32(20.0) + seed[st_] + face[st_].astype(f32) * f32(37.0),
-            b[st_] * f32(20.0) + f32(0.5) * seed[st_],
-            fp[st_] * f32(20.0),
-        )
-    base = np.ascontiguousarray(g[9:12].T)
-    albedo, emission = _materials(mat, face, an, bn, a, b, ha, hb, base, noise, fp, seed)
+    nly = np.broadcast_to(nly, nxc.shape)
+    ha = np.where(axis == 0, h[:, 2:3], h[:, 0:1])
+    hb = np.where(axis == 1, h[:, 2:3], h[:, 1:2])
     ndl = np.maximum(nxc * f32(L_cam[0]) + nly * f32(L_cam[1]) + nzc * f32(L_cam[2]), 0.0)
     sky_w = f32(0.75) - f32(0.25) * nly
-    colour = np.empty_like(albedo)
-    for ch in range(3):
-        irr = f32(lit.ambient[ch]) * sky_w + f32(lit.sun_color[ch]) * ndl
-        np.multiply(albedo[:, ch], irr, out=colour[:, ch])
-    if emission is not None:
-        colour += emission
-    return colour, albedo.mean(-1)
+    irr = [f32(lit.ambient[ch]) * sky_w + f32(lit.sun_color[ch]) * ndl for ch in range(3)]
+    flat = lambda a: np.ascontiguousarray(a, f32).reshape(-1)  # noqa: E731
+    return {
+        "nxc": flat(nxc), "nly": flat(nly), "nzc": flat(nzc), "ha": flat(ha), "hb": flat(hb),
+        "irr": [flat(x) for x in irr],
+    }  # fmt: skip
+
+
+def _box_faces(k, t, dx, dy, dz, center, half, cos_y, sin_y):
+    """Face hit and face coordinates of box pixels.
+
+    The hit ``t d`` in box ``k``'s frame is ``(lx, ry, lz)``; the face is on the axis of
+    largest ``|coordinate| / half extent`` (x, then y, then z on ties), numbered
+    ``2 axis + (coordinate < 0)``.
+
+    Returns:
+      ``(face (N,) int8, a, b)``: ``a`` and ``b`` (float32 metres from the face centre) are
+      ``(lz, ry)`` on x faces, ``(lx, lz)`` on y faces and ``(lx, ry)`` on z faces.
+    """
+    f32 = np.float32
+
+    def per_box(values):
+        return values.astype(f32).take(k)
+
+    c, s = per_box(cos_y), per_box(sin_y)
+    rx = t * dx
+    rx -= per_box(center[:, 0])
+    rz = t * dz
+    rz -= per_box(center[:, 2])
+    lx = c * rx
+    lx -= s * rz
+    lz = s * rx
+    lz += c * rz
+    del c, s, rx, rz
+    ry = t * dy
+    ry -= per_box(center[:, 1])
+    ax_ = np.abs(lx)
+    ax_ /= per_box(half[:, 0])
+    ay_ = np.abs(ry)
+    ay_ /= per_box(half[:, 1])
+    az_ = np.abs(lz)
+    az_ /= per_box(half[:, 2])
+    on_x = (ax_ >= ay_) & (ax_ >= az_)
+    y_not_z = ay_ >= az_
+    del ax_, ay_, az_
+    i8 = np.int8
+    face = np.where(
+        on_x,
+        ~(lx >= 0),
+        np.where(y_not_z, (~(ry >= 0)).view(i8) + i8(2), (~(lz >= 0)).view(i8) + i8(4)),
+    ).astype(i8)
+    a = np.where(on_x, lz, lx)
+    y_not_z &= ~on_x  # on a y face
+    b = np.where(y_not_z, lz, ry)
+    return face, a, b
+
+
+def _unit(a, h):
+    """``clip((a + h) / (2 h), 0, 1)``: a face coordinate mapped to [0, 1]."""
+    out = a + h
+    out /= 2 * h
+    np.maximum(out, 0.0, out=out)
+    return np.minimum(out, 1.0, out=out)
+
+
+def _fog(colour, distance, lit):
+    """In place: ``(colour - horizon) * exp(-distance / fog_distance) + horizon``, planar."""
+    f32 = np.float32
+    fog = np.exp(-distance * f32(1.0 / lit.fog_distance))
+    for c in range(3):
+        h = f32(lit.sky_horizon[c])
+        o = colour[c]
+        o -= h
+        o *= fog
+        o += h
 
 
 def _rect(an, bn, a0, a1, b0, b1):
@@ -1035,18 +1316,19 @@ def _rect(an, bn, a0, a1, b0, b1):
 _GLASS = np.array([0.10, 0.12, 0.16], np.float32)
 
 
-def _materials(mat, face, an, bn, a, b, ha, hb, base, noise, fp, seed):
+def _materials(albedo, mat, k, face, an, bn, a, b, ha, hb, noise, fp, seed, box_seed):
     """Per-material appearance: front/back cues (lights, windscreens, faces) and facades.
 
     The pixels are sorted by material (``mat`` ascending); each material paints its own
-    contiguous slice.
+    contiguous slice of the planar albedo ``(3, N)``, in place; the albedo ends clipped to
+    [0, 1].
 
     Returns:
-      ``(albedo (N, 3), emission (N, 3) or None)`` float32.
+      ``emission``: a list of ``(slice, mask, value)``, light added to the shaded colour of the
+      masked pixels of the slice (``value`` ``(3, 1)`` or ``(3, M)``).
     """
-    albedo = base * (1.0 + 0.04 * noise)[:, None]
-    emission = None
-    bounds = np.searchsorted(mat, np.arange(sc.NUM_MATERIALS + 1))
+    emission = []
+    bounds = np.searchsorted(mat, np.arange(sc.NUM_MATERIALS + 1, dtype=mat.dtype))
     for m in range(sc.NUM_MATERIALS):
         i0, i1 = int(bounds[m]), int(bounds[m + 1])
         if i1 == i0 or m not in _MATERIAL_FNS:
@@ -1054,6 +1336,7 @@ def _materials(mat, face, an, bn, a, b, ha, hb, base, noise, fp, seed):
         sel = slice(i0, i1)
         g = _Group(
             sel,
+            k[sel],
             face[sel],
             an[sel],
             bn[sel],
@@ -1064,21 +1347,23 @@ def _materials(mat, face, an, bn, a, b, ha, hb, base, noise, fp, seed):
             fp[sel],
             seed[sel],
             noise[sel],
+            box_seed,
         )
         emit = _MATERIAL_FNS[m](g, albedo)
-        if emit is not None:
-            if emission is None:
-                emission = np.zeros_like(albedo)
-            mask, value = emit
-            emission[sel][mask] = value
-    return _uclip(albedo, 0.0, 1.0), emission
+        if emit is not None and emit[0].any():
+            emission.append((sel, *emit))
+    np.maximum(albedo, 0.0, out=albedo)
+    np.minimum(albedo, 1.0, out=albedo)
+    return emission
 
 
 @dataclasses.dataclass
 class _Group:
-    """Face data of the pixels of one material (``sel`` slices the full arrays)."""
+    """Face data of the pixels of one material (``sel`` slices the full arrays; ``k`` are the
+    pixels' boxes, ``box_seed`` the seeds of all boxes)."""
 
     sel: slice
+    k: np.ndarray
     face: np.ndarray
     an: np.ndarray
     bn: np.ndarray
@@ -1089,6 +1374,7 @@ class _Group:
     fp: np.ndarray
     seed: np.ndarray
     noise: np.ndarray
+    box_seed: np.ndarray
 
     @property
     def front(self):
@@ -1111,13 +1397,20 @@ class _Group:
 
 
 def _put(albedo, g, mask, colour):
+    """Sets the albedo of the masked pixels of group ``g``: one colour ``(3,)`` or per-pixel
+    colours ``(3, n)`` of the whole group."""
     if mask.any():
-        albedo[g.sel][mask] = colour if np.ndim(colour) == 1 else colour[mask]
+        view = albedo[:, g.sel]
+        if np.ndim(colour) == 1:
+            view[:, mask] = np.asarray(colour)[:, None]
+        else:
+            view[:, mask] = colour[:, mask]
 
 
 def _scale(albedo, g, mask, factor):
     if mask.any():
-        albedo[g.sel][mask] *= factor
+        view = albedo[:, g.sel]
+        view[:, mask] *= factor
 
 
 def _m_paint(g, albedo):
@@ -1132,13 +1425,17 @@ def _m_paint(g, albedo):
     _put(albedo, g, head, np.array([0.95, 0.95, 0.88]))
     _put(albedo, g, tail, np.array([0.7, 0.05, 0.04]))
     _put(albedo, g, g.face == 2, np.array([0.05, 0.05, 0.05]))
-    emit = np.where(head[:, None], np.array([0.12, 0.12, 0.1], np.float32), 0.0)
-    emit = emit + np.where(tail[:, None], np.array([0.1, 0.0, 0.0], np.float32), 0.0)
-    return (head | tail), emit[head | tail]
+    lit_ = head | tail
+    emit = np.where(
+        head[lit_][None, :],
+        np.array([[0.12], [0.12], [0.1]], np.float32),
+        np.array([[0.1], [0.0], [0.0]], np.float32),
+    )
+    return lit_, emit
 
 
 def _glass(g):
-    return _GLASS[None, :] * (1.0 + 1.2 * (1.0 - g.bn))[:, None]
+    return _GLASS[:, None] * (1.0 + 1.2 * (1.0 - g.bn))[None, :]
 
 
 def _m_cabin(g, albedo):
@@ -1178,7 +1475,7 @@ def _m_bike(g, albedo):
     _put(albedo, g, g.front, np.array([0.95, 0.95, 0.9]))
     _put(albedo, g, g.back, np.array([0.8, 0.05, 0.05]))
     lamp = g.front
-    return lamp, np.array([0.15, 0.15, 0.12], np.float32)
+    return lamp, np.array([[0.15], [0.15], [0.12]], np.float32)
 
 
 def _m_torso(g, albedo):
@@ -1201,23 +1498,33 @@ def _m_head(g, albedo):
 
 
 def _m_building(g, albedo):
-    # Windows on the facades (metres on the face; 3 m floors, 2.6 m bays), box-filtered.
+    # Windows on the facades (metres on the face; 3 m floors, 2.6 m bays), box-filtered:
+    # coverage pulse(am) * pulse(bm) on walls above 2.5 m. Only pixels with some window change
+    # (elsewhere the blend albedo * 1 + wcol * 0 is the albedo), so each factor is evaluated
+    # only where the previous ones are non-zero.
     am = g.a + g.ha
     bm = g.hb - g.b  # height above the face's bottom edge
-    walls = ~g.top
-    win = _pulse(am, 2.6, 0.7, 1.9, g.fp) * _pulse(bm, 3.0, 1.0, 2.3, g.fp) * (bm > 2.5) * walls
-    wcol = _GLASS[None, :] * (1.2 + 0.6 * np.cos(g.seed * 1.7))[:, None]
-    sel = g.sel
-    albedo[sel] = albedo[sel] * (1.0 - win[:, None]) + wcol * win[:, None]
+    nz = np.flatnonzero((bm > 2.5) & ~g.top)
+    win = _pulse(am[nz], 2.6, 0.7, 1.9, g.fp[nz])
+    keep = win > 0
+    nz, win = nz[keep], win[keep]
+    win *= _pulse(bm[nz], 3.0, 1.0, 2.3, g.fp[nz])
+    keep = win > 0
+    nz, win = nz[keep], win[keep]
+    if nz.size:
+        shade = (1.2 + 0.6 * np.cos(g.box_seed * 1.7)).take(g.k[nz])  # per box
+        wcol = _GLASS[:, None] * shade[None, :]
+        view = albedo[:, g.sel]
+        view[:, nz] = view[:, nz] * (1.0 - win)[None, :] + wcol * win[None, :]
     _put(albedo, g, g.top, np.array([0.3, 0.3, 0.32]))
 
 
 def _m_wall(g, albedo):
-    albedo[g.sel] *= (1.0 + 0.12 * g.noise)[:, None]
+    albedo[:, g.sel] *= (1.0 + 0.12 * g.noise)[None, :]
 
 
 def _m_foliage(g, albedo):
-    albedo[g.sel] *= _uclip(1.0 + 0.45 * g.noise, 0.3, 2.0)[:, None]
+    albedo[:, g.sel] *= _uclip(1.0 + 0.45 * g.noise, 0.3, 2.0)[None, :]
 
 
 def _m_sign(g, albedo):
