@@ -52,6 +52,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import math
 import pathlib
 import time
 from collections.abc import Sequence
@@ -834,6 +835,7 @@ def evaluate(cfg, model, variables, workdir: pathlib.Path, *, figures_dir: pathl
                 evals["radial"].add(gt_r, np.maximum(pred, 1e-3), name=s["name"])
             pred = to_eval_depth(cfg, pred, np.asarray(s["K"], np.float64), s["dist"])
             gt = np.where(valid, gt, 0.0)
+            seen = valid & (pred > 0)  # drawn pixels: the image circle without the ego vehicle
             pred = np.maximum(pred, 1e-3)
             evals[""].add(gt, pred, name=s["name"])
             corrected = {}
@@ -856,7 +858,14 @@ def evaluate(cfg, model, variables, workdir: pathlib.Path, *, figures_dir: pathl
                     corrected[name] = out
                     evals[name].add(gt, np.maximum(out, 1e-3), name=s["name"])
             if shown < cfg.eval.num_figures:
-                draw_figure(cfg, s, pred, corrected.get("post_opt"), figures_dir)
+                post = corrected.get("post_opt")
+                draw_figure(
+                    cfg,
+                    s,
+                    np.where(seen, pred, 0.0),
+                    None if post is None else np.where(seen, post, 0.0),
+                    figures_dir,
+                )
                 shown += 1
     metrics: dict[str, float] = {}
     for prefix, ev in evals.items():
@@ -893,15 +902,15 @@ def draw_figure(cfg, sample: dict, pred: np.ndarray, corrected, out: pathlib.Pat
     ]
     if corrected is not None:
         panels.append(("post-optimised", viz.colorize_depth(corrected, max_depth=max_d)))
-    scale = max(1, int(round(320 / image.shape[1])))  # readable at small resolutions
+    scale = max(1, math.ceil(400 / image.shape[1]))  # readable at small resolutions
     labelled = []
     for label, panel in panels:
         panel = np.ascontiguousarray(
             cv2.resize(panel, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
         )
-        cv2.putText(
-            panel, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
-        )
+        for colour, thick in (((0, 0, 0), 3), ((255, 255, 255), 1)):  # outlined text
+            font = cv2.FONT_HERSHEY_SIMPLEX
+            cv2.putText(panel, label, (4, 14), font, 0.45, colour, thick, cv2.LINE_AA)
         labelled.append(panel)
     strip = np.concatenate(labelled, 0)
     name = sample["name"].replace("/", "_")
