@@ -68,7 +68,7 @@ from jaxvision3d import viz
 from jaxvision3d.data import kitti_odometry, synthetic
 from jaxvision3d.data import loader as loader_lib
 from jaxvision3d.data import transforms as T
-from jaxvision3d.errors import Jaxvision3dError
+from jaxvision3d.errors import FileFormatError, Jaxvision3dError
 from jaxvision3d.eval import depth as depth_eval
 from jaxvision3d.geometry import cameras
 from jaxvision3d.losses import distill, photometric
@@ -444,17 +444,29 @@ class FrameDataset:
                 else:
                     out[f"eval/{key}"] = np.zeros(image.shape[:2], np.float32)
             out["eval/image"] = image
-            out["name"] = f"{seq.sequence}/{frame:06d}"
+            out["name"] = f"{sequence_name(seq)}/{frame:06d}"
         return out
 
 
+def sequence_name(seq) -> str:
+    """A short name of a sequence / drive for file names and logs."""
+    for attr in ("sequence", "drive"):
+        if getattr(seq, attr, None):
+            return str(getattr(seq, attr)).replace("/", "_")
+    return pathlib.Path(seq.drive_dir).name
+
+
 def read_depth_map(path: pathlib.Path, scale: float) -> np.ndarray:
-    """A uint16 depth PNG as float32 metres (``value / scale``; 0 = none)."""
+    """A uint16 depth PNG as float32 metres (``value / scale``; 0 = none).
+
+    Raises:
+      FileFormatError: a missing file, or one that is not a single-channel uint16 PNG.
+    """
     if not path.is_file():
-        raise Jaxvision3dError(f"depth map not found: {path}")
+        raise FileFormatError("depth map not found", path=str(path))
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
-        raise Jaxvision3dError(f"{path}: expected a single-channel uint16 PNG")
+        raise FileFormatError("expected a single-channel uint16 PNG", path=str(path))
     return raw.astype(np.float32) / np.float32(scale)
 
 

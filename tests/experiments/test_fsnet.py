@@ -172,3 +172,17 @@ def test_kitti_odometry_layout_is_read_like_the_synthetic_default(smoke_config):
         np.testing.assert_allclose(a["T_src_tgt"][name], b["T_src_tgt"][name])
     # The ego car drives forward: the previous frame sees the target's points farther away.
     assert a["T_src_tgt"]["prev"][2, 3] > 0 > a["T_src_tgt"]["next"][2, 3]
+
+
+def test_depth_maps_are_checked(tmp_path):
+    import cv2
+
+    from jaxvision3d.errors import FileFormatError
+
+    with pytest.raises(FileFormatError, match="not found"):
+        fsnet.read_depth_map(tmp_path / "missing.png", 256.0)
+    cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((4, 5, 3), np.uint8))
+    with pytest.raises(FileFormatError, match="uint16"):
+        fsnet.read_depth_map(tmp_path / "rgb.png", 256.0)
+    cv2.imwrite(str(tmp_path / "d.png"), np.full((4, 5), 512, np.uint16))
+    np.testing.assert_array_equal(fsnet.read_depth_map(tmp_path / "d.png", 256.0), 2.0)
