@@ -259,8 +259,9 @@ def synthetic_root(cfg) -> pathlib.Path:
     return root
 
 
-def open_sequences(cfg, split: str) -> list[kitti_odometry.KittiOdometrySequence]:
-    """The posed sequences of a split (``"train"`` or ``"val"``)."""
+def open_sequences(cfg, split: str) -> list:
+    """The posed sequences (:class:`~jaxvision3d.data.sequence.PosedSequence` readers) of a split
+    (``"train"`` or ``"val"``)."""
     d = cfg.data
     if d.kind == "synthetic":
         root = synthetic_root(cfg) / split
@@ -484,10 +485,8 @@ class RandomSequenceMirror(T.Transform):
         if rng.random() >= self.prob:
             return dict(sample)
         out = T.mirror(sample)
-        if self.model == "mei":
+        if self.model == "mei":  # Kannala-Brandt is radially symmetric: unchanged
             out["dist"] = sample["dist"] * np.array([1, 1, 1, 1, -1], np.float32)
-        elif self.model == "kb":
-            pass  # radially symmetric: unchanged
         return out
 
 
