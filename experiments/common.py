@@ -21,6 +21,8 @@ from typing import Any
 
 import ml_collections
 
+from jaxvision3d.train import loop
+
 
 def workdir_layout(workdir: str | pathlib.Path) -> dict[str, pathlib.Path]:
     """Create and return the standard run folders: ``figures/``, ``predictions/``, ``ckpt/``."""
@@ -60,6 +62,30 @@ class StepBatches:
         if self._next[1] == 0:
             self._it = None
         return self.convert(batch)
+
+
+def fit_on_loader(cfg, state, step_fn, loader, *, convert, num_steps: int, key, workdir):
+    """:func:`jaxvision3d.train.loop.fit` over a ``Loader`` with the experiments' conventions.
+
+    Batches come from :class:`StepBatches` (``convert`` applied), each checkpoint records the
+    loader position and the config, and the cadence comes from ``cfg.train.ckpt_every`` /
+    ``log_every``; the run stops after 50 consecutive non-finite steps.
+    """
+    n = len(loader)
+    return loop.fit(
+        state,
+        step_fn,
+        batch_fn=StepBatches(loader, convert),
+        num_steps=num_steps,
+        key=key,
+        workdir=workdir,
+        ckpt_every=cfg.train.ckpt_every,
+        log_every=cfg.train.log_every,
+        config=cfg.to_dict(),
+        examples_per_step=cfg.data.batch_size,
+        extra_fn=lambda step: {"loader": {"epoch": step // n, "batch": step % n}},
+        max_consecutive_nonfinite=50,
+    )
 
 
 def write_config(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> None:

@@ -581,22 +581,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         loop.make_train_step(make_loss_fn(cfg, model, head), tx, lr_schedule=schedule),
         donate_argnums=(0,),
     )
-    batches = common.StepBatches(loader, device_batch)
-    state = loop.fit(
+    state = common.fit_on_loader(
+        cfg,
         state,
         step_fn,
-        batch_fn=batches,
+        loader,
+        convert=device_batch,
         num_steps=num_steps,
         key=jax.random.fold_in(key, 2),
         workdir=wd,
-        ckpt_every=cfg.train.ckpt_every,
-        log_every=cfg.train.log_every,
-        config=cfg.to_dict(),
-        examples_per_step=cfg.data.batch_size,
-        extra_fn=lambda step: {
-            "loader": {"epoch": step // steps_per_epoch, "batch": step % steps_per_epoch}
-        },
-        max_consecutive_nonfinite=50,
     )
     loader.close()
     train_s = time.perf_counter() - t_start
