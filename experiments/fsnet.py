@@ -65,7 +65,7 @@ import numpy as np
 
 from experiments import common
 from jaxvision3d import viz
-from jaxvision3d.data import kitti_odometry, synthetic
+from jaxvision3d.data import flow_masks, kitti360, kitti_odometry, kitti_raw, synthetic
 from jaxvision3d.data import loader as loader_lib
 from jaxvision3d.data import transforms as T
 from jaxvision3d.errors import FileFormatError, Jaxvision3dError
@@ -232,29 +232,23 @@ def synthetic_root(cfg) -> pathlib.Path:
     if not (root / "DONE").exists():
         t0 = time.perf_counter()
         rig = synthetic_rig(cfg)
-        # Training and validation sequences are different scenes: sequence numbers differ.
-        synthetic.write_sequence_dataset(
-            root / "train",
-            num_frames=d.frames_per_sequence,
-            num_sequences=d.num_sequences,
-            seed=cfg.seed,
-            rig=rig,
-            vo_points=d.vo_points,
-            vo_noise=d.vo_noise,
-            crossing=d.crossing,
-            workers=max(1, d.num_workers),
+        # Training and validation sequences are different scenes: their seeds differ.
+        splits = (
+            ("train", d.frames_per_sequence, d.num_sequences, cfg.seed),
+            ("val", d.val_frames_per_sequence, d.val_sequences_count, cfg.seed + 1_000),
         )
-        synthetic.write_sequence_dataset(
-            root / "val",
-            num_frames=d.val_frames_per_sequence,
-            num_sequences=d.val_sequences_count,
-            seed=cfg.seed + 1_000,
-            rig=rig,
-            vo_points=d.vo_points,
-            vo_noise=d.vo_noise,
-            crossing=d.crossing,
-            workers=max(1, d.num_workers),
-        )
+        for split, num_frames, num_sequences, seed in splits:
+            synthetic.write_sequence_dataset(
+                root / split,
+                num_frames=num_frames,
+                num_sequences=num_sequences,
+                seed=seed,
+                rig=rig,
+                vo_points=d.vo_points,
+                vo_noise=d.vo_noise,
+                crossing=d.crossing,
+                workers=max(1, d.num_workers),
+            )
         (root / "DONE").write_text(f"{time.perf_counter() - t0:.1f} s\n")
     return root
 
@@ -279,8 +273,6 @@ def open_sequences(cfg, split: str) -> list:
         )
     offsets = tuple(d.frame_offsets) if split == "train" else ()
     if d.kind == "kitti_raw":
-        from jaxvision3d.data import kitti_raw
-
         # KITTI raw drives (oxts poses): ids are drive folders relative to the root, e.g.
         # "2011_09_26/2011_09_26_drive_0001_sync"; validation ground truth in
         # <drive>/<depth_folder>/%010d.png (e.g. the depth benchmark's
@@ -296,8 +288,6 @@ def open_sequences(cfg, split: str) -> list:
             for drive in ids
         ]
     if d.kind == "kitti360":
-        from jaxvision3d.data import kitti360
-
         # KITTI-360 drives: ids are drive names; validation ground truth (uint16 / 256 m) in
         # <root>/<depth_folder>/<drive>/%010d.png, ego mask from data.ego_mask.
         return [
@@ -387,14 +377,12 @@ class FrameDataset:
         *,
         cams: Sequence[tuple[np.ndarray, np.ndarray]],
         ego_mask: np.ndarray | None = None,
-        motion_masks: Sequence | None = None,
         eval_maps: dict | None = None,
         every: int = 1,
     ):
         self.sequences = list(sequences)
         self.cams = list(cams)
         self.ego_mask = ego_mask
-        self.motion_masks = None if motion_masks is None else list(motion_masks)
         self.eval_maps = eval_maps
         self.index = [
             (s, i) for s, seq in enumerate(self.sequences) for i in range(0, len(seq), every)
@@ -432,8 +420,8 @@ class FrameDataset:
         if names:
             out["frames"] = {k: raw["image"][k] for k in names}
             out["T_src_tgt"] = {k: raw["T_src_tgt"][k] for k in names}
-        if self.motion_masks is not None:
-            masks = self.motion_masks[s].get(int(raw["frame"]))
+        if "motion_mask" in raw:  # flow_masks.MotionMaskedDataset: moving in any source
+            masks = raw["motion_mask"]
             out["motion_mask"] = np.any(np.stack([masks[k] for k in names]), 0).astype(np.uint8)
         if self.eval_maps is not None:
             frame = int(raw["frame"])
@@ -508,8 +496,6 @@ def make_transforms(cfg, *, train: bool) -> T.Compose:
 
 def load_ego_mask(cfg, seq, size: tuple[int, int]) -> np.ndarray | None:
     """The configured ego-vehicle mask at ``size`` (H, W) of the data set's images, or None."""
-    from jaxvision3d.data import kitti360
-
     path = cfg.data.ego_mask
     if path == "auto":
         path = seq.root / "calibration" / f"ego_mask_image_{int(cfg.data.image[-1]):02d}.png"
@@ -523,24 +509,19 @@ def load_ego_mask(cfg, seq, size: tuple[int, int]) -> np.ndarray | None:
     return mask
 
 
-def motion_mask_caches(cfg, sequences) -> list | None:
-    """One cached epipolar flow mask per sequence (computed on first use), or None when off."""
+def with_motion_masks(cfg, seq):
+    """``seq`` wrapped in :class:`~jaxvision3d.data.flow_masks.MotionMaskedDataset` (its cached
+    epipolar flow masks, computed on first use) when ``loss.motion_mask`` is on, else ``seq``."""
     if not cfg.loss.motion_mask:
-        return None
-    from jaxvision3d.data import flow_masks
-
-    caches = []
-    for seq in sequences:
-        width = seq[0]["image"]["cur"].shape[1]
-        caches.append(
-            flow_masks.precompute_motion_masks(
-                seq,
-                pathlib.Path(cfg.data.cache_dir) / "motion_masks",
-                method=cfg.loss.flow_method,
-                threshold=flow_masks.scaled_threshold(cfg.loss.flow_threshold, width),
-            )
-        )
-    return caches
+        return seq
+    width = seq[0]["image"]["cur"].shape[1]
+    cache = flow_masks.precompute_motion_masks(
+        seq,
+        pathlib.Path(cfg.data.cache_dir) / "motion_masks",
+        method=cfg.loss.flow_method,
+        threshold=flow_masks.scaled_threshold(cfg.loss.flow_threshold, width),
+    )
+    return flow_masks.MotionMaskedDataset(seq, cache)
 
 
 def frame_dataset(cfg, split: str) -> FrameDataset:
@@ -549,11 +530,12 @@ def frame_dataset(cfg, split: str) -> FrameDataset:
     seqs = open_sequences(cfg, split)
     size = seqs[0][0]["image"]["cur"].shape[:2]
     train = split == "train"
+    cams = [sequence_camera(cfg, s) for s in seqs]
+    ego_mask = load_ego_mask(cfg, seqs[0], size)
     return FrameDataset(
-        seqs,
-        cams=[sequence_camera(cfg, s) for s in seqs],
-        ego_mask=load_ego_mask(cfg, seqs[0], size),
-        motion_masks=motion_mask_caches(cfg, seqs) if train else None,
+        [with_motion_masks(cfg, s) for s in seqs] if train else seqs,
+        cams=cams,
+        ego_mask=ego_mask,
         eval_maps=None if train else eval_maps(cfg),
         every=1 if train else cfg.eval.every,
     )
@@ -734,21 +716,15 @@ def train_stage(cfg, stage: str, workdir: pathlib.Path, *, teacher=None) -> dict
         loop.make_train_step(make_loss_fn(cfg, model, student=student), tx, lr_schedule=schedule),
         donate_argnums=(0,),
     )
-    state = loop.fit(
+    state = common.fit_on_loader(
+        cfg,
         state,
         step_fn,
-        batch_fn=common.StepBatches(loader, convert),
+        loader,
+        convert=convert,
         num_steps=num_steps,
         key=jax.random.fold_in(key, 2),
         workdir=workdir,
-        ckpt_every=cfg.train.ckpt_every,
-        log_every=cfg.train.log_every,
-        config=cfg.to_dict(),
-        examples_per_step=cfg.data.batch_size,
-        extra_fn=lambda step: {
-            "loader": {"epoch": step // steps_per_epoch, "batch": step % steps_per_epoch}
-        },
-        max_consecutive_nonfinite=50,
     )
     loader.close()
     return {"params": state.params, "batch_stats": state.batch_stats}
@@ -761,16 +737,10 @@ def restore_stage(cfg, stage: str, workdir: pathlib.Path) -> dict:
         raise Jaxvision3dError(
             f"no {stage} checkpoint in {ckpt_dir}: run --config.stage={stage} (or all) first"
         )
-    dataset = eval_dataset(cfg)
-    transform = make_transforms(cfg, train=False)
-    sample = loader_lib.collate([transform(dataset[0])], max_objects=0)
+    h, w = cfg.data.input_size
     model = make_model(cfg, student=stage == "student")
-    variables = model.init(
-        jax.random.key(0),
-        jnp.asarray(sample["image"], jnp.float32),
-        jnp.asarray(sample["K"][:, 0, 0], jnp.float32),
-        train=False,
-    )
+    # The restore target only needs the structure: initialise on a blank input.
+    variables = model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)), jnp.ones((1,)), train=False)
     tx, _ = optimizers.make_optimizer(cfg.optim, steps_per_epoch=1)
     target = state_lib.create_train_state(variables, tx)
     manager = checkpoint.CheckpointManager(ckpt_dir)
@@ -798,7 +768,12 @@ def to_eval_depth(cfg, pred: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.
     return np.where(np.asarray(valid) & (z > 0), z, 0.0).astype(np.float32)
 
 
-def _evaluator(cfg) -> depth_eval.DepthEvaluator:
+def depth_metrics(ev: depth_eval.DepthEvaluator, prefix: str) -> dict[str, float]:
+    """The evaluator's ``depth/<m>`` results as ``<prefix>/<m>`` floats."""
+    return {f"{prefix}/{k[6:]}": float(v) for k, v in ev.result().items() if k.startswith("depth/")}
+
+
+def evaluator(cfg) -> depth_eval.DepthEvaluator:
     return depth_eval.DepthEvaluator(
         protocol="eigen",
         median_scaling=True,
@@ -815,11 +790,11 @@ def evaluate(cfg, model, variables, workdir: pathlib.Path, *, figures_dir: pathl
     dataset = eval_dataset(cfg)
     transform = make_transforms(cfg, train=False)
     depth_fn = make_depth_fn(model)
-    evals = {"": _evaluator(cfg)}
+    evals = {"": evaluator(cfg)}
     if cfg.data.distance_folder:
-        evals["radial"] = _evaluator(cfg)
+        evals["radial"] = evaluator(cfg)
     if cfg.eval.post_opt:
-        evals.update({name: _evaluator(cfg) for name in POST_OPT_VARIANTS})
+        evals.update({name: evaluator(cfg) for name in POST_OPT_VARIANTS})
     n_rows, n_cols = cfg.eval.slic_grid
     post_ms = []
     bs = cfg.eval.batch_size
@@ -880,16 +855,11 @@ def evaluate(cfg, model, variables, workdir: pathlib.Path, *, figures_dir: pathl
                 shown += 1
     metrics: dict[str, float] = {}
     for prefix, ev in evals.items():
-        if not ev.per_image:
-            continue
-        res = ev.result()
-        for k, v in res.items():
-            if k.startswith("depth/"):
-                metrics[f"{prefix}/{k[6:]}" if prefix else k] = float(v)
+        if ev.per_image:
+            metrics.update(depth_metrics(ev, prefix or "depth"))
     if post_ms:
         # The first call compiles; report the steady state.
         metrics["post_opt/ms_per_image"] = float(np.median(post_ms[1:] or post_ms))
-    (workdir / "depth_eval.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     return metrics
 
 
@@ -950,7 +920,9 @@ def draw_figure(cfg, sample: dict, pred: np.ndarray, corrected, out: pathlib.Pat
 # =================================================================================================
 # Train and evaluate
 # =================================================================================================
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, extra_eval=None) -> dict:
+    """Runs the configured stages; ``extra_eval(cfg, model, variables, dirs) -> metrics`` adds
+    evaluations of the evaluated model (e.g. the real KITTI-360 frame of the fisheye variant)."""
     cfg = config
     if cfg.stage not in STAGES:
         raise Jaxvision3dError(f"unknown stage {cfg.stage!r}: one of {STAGES}")
@@ -980,6 +952,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
             variables = restore_stage(cfg, which, folder)
         model = make_model(cfg, student=which == "student")
         metrics.update(evaluate(cfg, model, variables, wd, figures_dir=dirs["figures"]))
+        if extra_eval is not None:
+            metrics.update(extra_eval(cfg, model, variables, dirs))
         metrics["eval/model"] = which
     metrics["wall_s"] = time.perf_counter() - t_start
     common.write_metrics(metrics, wd)

@@ -113,12 +113,9 @@ def run_real_frame(cfg, model, variables, folder: pathlib.Path, figures: pathlib
     rays, valid = cam.unproject(cameras.pixel_grid(*size))
     valid = np.asarray(valid)
     pred = np.where(valid, pred, 0.0).astype(np.float32)
-    metrics = {}
-    ev = depth_eval.DepthEvaluator(protocol="eigen", median_scaling=True, crop=None)
+    ev = fsnet.evaluator(cfg)  # Eigen caps, no crop (the fisheye presets)
     ev.add(np.where(valid, gt, 0.0), np.maximum(pred, 1e-3), name="kitti360_real")
-    for k, v in ev.result().items():
-        if k.startswith("depth/"):
-            metrics[f"kitti360_real/{k[6:]}"] = float(v)
+    metrics = fsnet.depth_metrics(ev, "kitti360_real")
     z = np.where(valid, np.asarray(rays[..., 2]) * pred, 0.0)
     small = (512, 512)
     strip = np.concatenate(
@@ -134,16 +131,13 @@ def run_real_frame(cfg, model, variables, folder: pathlib.Path, figures: pathlib
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
-    metrics = fsnet.train_and_evaluate(config, workdir)
-    real = pathlib.Path(config.eval.real_kitti360) if config.eval.real_kitti360 else None
-    if config.stage in ("all", "eval") and real is not None and real.is_dir():
-        wd = pathlib.Path(workdir)
-        which = config.eval.model
-        variables = fsnet.restore_stage(config, which, wd / which)
-        model = fsnet.make_model(config, student=which == "student")
-        metrics.update(run_real_frame(config, model, variables, real, wd / "figures"))
-        common.write_metrics(metrics, wd)
-    return metrics
+    def real_frame(cfg, model, variables, dirs) -> dict:
+        real = pathlib.Path(cfg.eval.real_kitti360) if cfg.eval.real_kitti360 else None
+        if real is None or not real.is_dir():
+            return {}
+        return run_real_frame(cfg, model, variables, real, dirs["figures"])
+
+    return fsnet.train_and_evaluate(config, workdir, extra_eval=real_frame)
 
 
 if __name__ == "__main__":
