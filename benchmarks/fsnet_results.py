@@ -36,20 +36,15 @@ def read_run(workdir: pathlib.Path) -> tuple[dict, dict]:
 
 
 def summary(metrics: dict) -> dict:
+    """Rounded headline metrics of every evaluation a run reports (depth, post-optimisation
+    variants, fisheye radial distance, the real KITTI-360 frame)."""
     out = {}
-    for v in VARIANTS:
+    for v in (*VARIANTS, "radial", "kitti360_real"):
         if f"{v}/abs_rel" not in metrics:
             continue
         out[v] = {k: round(metrics[f"{v}/{k}"], 4) for k in KEYS}
         out[v]["abs_rel_median_scaled"] = round(metrics[f"{v}/abs_rel_median_scaled"], 4)
         out[v]["median_ratio"] = round(metrics[f"{v}/median_ratio"], 4)
-    for prefix in ("radial", "kitti360_real"):
-        if f"{prefix}/abs_rel" in metrics:
-            out[prefix] = {k: round(metrics[f"{prefix}/{k}"], 4) for k in KEYS}
-            out[prefix]["abs_rel_median_scaled"] = round(
-                metrics[f"{prefix}/abs_rel_median_scaled"], 4
-            )
-            out[prefix]["median_ratio"] = round(metrics[f"{prefix}/median_ratio"], 4)
     return out
 
 

@@ -582,18 +582,19 @@ def kannala_brandt_from_mei(
     """
     p = {k: float(np.asarray(getattr(cam, k))) for k in MeiUnified._fields}
     xi, k1, k2 = p["xi"], p["k1"], p["k2"]
+
+    def mei_radius(theta):  # normalised distorted radius of a ray at angle theta
+        m = np.sin(theta) / (np.cos(theta) + xi)
+        return m * (1 + k1 * m**2 + k2 * m**4)
+
     w = xi if xi <= 1.0 else 1.0 / xi
     limit = min(math.radians(100.0), math.acos(-w) - 1e-3)
-    theta = np.linspace(1e-4, limit, 4 * num)
-    m = np.sin(theta) / (np.cos(theta) + xi)
-    md = m * (1 + k1 * m**2 + k2 * m**4)
-    increasing = np.diff(md, prepend=0.0) > 0
     if max_angle is None:
-        bad = np.flatnonzero(~increasing)
+        theta = np.linspace(1e-4, limit, 4 * num)
+        bad = np.flatnonzero(np.diff(mei_radius(theta), prepend=0.0) <= 0)
         max_angle = float(theta[bad[0] - 1]) if bad.size else float(limit)
     theta = np.linspace(1e-4, max_angle, num)
-    m = np.sin(theta) / (np.cos(theta) + xi)
-    md = m * (1 + k1 * m**2 + k2 * m**4)
+    md = mei_radius(theta)
     A = np.stack([theta ** (2 * i + 1) for i in range(5)], 1)
     a = np.linalg.lstsq(A, md, rcond=None)[0]
     err = float(np.max(np.abs(A @ a - md)) * max(p["fx"], p["fy"]))
