@@ -13,6 +13,24 @@ import time
 from collections.abc import Callable
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def load_config(spec: str):
+    """An experiment's config from ``"experiments/<task>.py:<preset>"``, read as a config file.
+
+    The file is loaded by path, the way ``--config=`` loads it on the command line
+    (ml_collections config files); the benchmarks import nothing from the ``experiments``
+    package and need only ``get_config``.
+    """
+    import importlib.util
+
+    path, _, preset = spec.partition(":")
+    file = ROOT / path
+    module_spec = importlib.util.spec_from_file_location(f"_config_{file.stem}", file)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module.get_config(preset or None)
 
 
 def machine() -> dict:

@@ -27,10 +27,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.common import time_fn, write_result  # noqa: E402
-from experiments import gac_mono3d  # noqa: E402
-from jaxvision3d import anchors as anchors_lib  # noqa: E402
-from jaxvision3d.postprocess import gac_postprocess  # noqa: E402
+from benchmarks.common import load_config, time_fn, write_result  # noqa: E402
+from jaxvision3d import (
+    detection,  # noqa: E402
+    gac,  # noqa: E402
+)
 from jaxvision3d.train import loop, optimizers  # noqa: E402
 from jaxvision3d.train import state as state_lib
 
@@ -52,15 +53,15 @@ def _priors_table(anchors: np.ndarray, P2: np.ndarray) -> np.ndarray:
 
 
 def _setup(preset: str, **overrides):
-    cfg = gac_mono3d.get_config(preset)
+    cfg = load_config(f"experiments/gac_mono3d.py:{preset}")
     for k, v in overrides.items():
         section, name = k.split(".")
         cfg[section][name] = v
     h, w = cfg.data.input_size
     P2 = P2_KITTI_288 * np.array([[w / 1280], [h / 288], [1.0]], np.float32)
-    anchors = anchors_lib.generate_anchors((h, w), stride=16, scales=gac_mono3d.scales(cfg))
-    head = gac_mono3d.Head(jnp.asarray(anchors), jnp.asarray(_priors_table(anchors, P2)))
-    model = gac_mono3d.make_model(cfg)
+    anchors = detection.generate_anchors((h, w), stride=16, scales=gac.scales(cfg))
+    head = gac.AnchorTable(jnp.asarray(anchors), jnp.asarray(_priors_table(anchors, P2)))
+    model = gac.make_model(cfg)
     return cfg, P2, head, model
 
 
@@ -71,7 +72,7 @@ def bench_inference(preset: str, label: str, **overrides) -> dict:
     P2b = jnp.asarray(P2)[None]
     variables = model.init(jax.random.key(0), image, P2b, train=False)
     net = jax.jit(lambda v, x, P: model.apply(v, x, P, train=False))
-    predict = gac_mono3d.make_predict_fn(cfg, model, head)
+    predict = gac.make_predict_fn(cfg, model, head)
     t_net = time_fn(lambda: jax.block_until_ready(net(variables, image, P2b)), repeats=5)
     t_all = time_fn(lambda: jax.block_until_ready(predict(variables, image, P2b)), repeats=5)
     return {
@@ -81,18 +82,18 @@ def bench_inference(preset: str, label: str, **overrides) -> dict:
 
 
 def bench_postprocess() -> dict:
-    anchors = anchors_lib.generate_anchors((288, 1280))
+    anchors = detection.generate_anchors((288, 1280))
     table = _priors_table(anchors, P2_KITTI_288)
     rng = np.random.default_rng(0)
-    mask = np.asarray(anchors_lib.anchor_ground_mask(anchors, table, P2_KITTI_288))
+    mask = np.asarray(detection.anchor_ground_mask(anchors, table, P2_KITTI_288))
     cand = rng.choice(np.flatnonzero(mask), 200, replace=False)
     logits = rng.uniform(1.2, 5.0, (200, 1)).astype(np.float32)
     reg = rng.normal(0, 0.1, (200, 12)).astype(np.float32)
     facing = rng.normal(0, 2, (200,)).astype(np.float32)
     args = (anchors[cand], logits, reg, facing, table[cand], P2_KITTI_288)
-    out = gac_postprocess(*args, max_detections=100)
+    out = gac.postprocess(*args, max_detections=100)
     t = time_fn(
-        lambda: jax.block_until_ready(gac_postprocess(*args, max_detections=100)), repeats=50
+        lambda: jax.block_until_ready(gac.postprocess(*args, max_detections=100)), repeats=50
     )
     return {
         "postprocess_200_candidates_ms": 1e3 * t["median_s"],
@@ -133,7 +134,7 @@ def bench_train_step(
     tx, schedule = optimizers.make_optimizer(cfg.optim, steps_per_epoch=100)
     state = state_lib.create_train_state(variables, tx)
     step = jax.jit(
-        loop.make_train_step(gac_mono3d.make_loss_fn(cfg, model, head), tx, lr_schedule=schedule),
+        loop.make_train_step(gac.make_loss_fn(cfg, model, head), tx, lr_schedule=schedule),
         donate_argnums=(0,),
     )
     key = jax.random.key(1)

@@ -6,7 +6,7 @@ On the real KITTI sample (``../shared/data/kitti_depth``, RGB downscaled to 192 
 ``INTER_AREA``, the GT depth with nearest neighbour): a synthetic prediction (devkit-filled GT,
 smoothed, x 0.7, smooth log noise) and 800 GT pixels as the VO depth. Timed, jitted, float32:
 
-* ``slic3d_plus_solve_ms``: :func:`jaxvision3d.postprocess.post_opt.post_optimize` end to end
+* ``slic3d_plus_solve_ms``: :func:`jaxvision3d.depth.post_opt.post_optimize` end to end
   (10 x 18 seeds, 3 iterations, 800 VO points, hook lambdas) -- the PERFORMANCE_TARGETS row
   (<= 20 ms; PyTorch reference 4.3 s with its ``torch.norm`` fixed, 28 ms after SLIC; the thesis
   40 ms on an RTX 2080Ti);
@@ -32,9 +32,9 @@ import numpy as np  # noqa: E402
 from skimage import segmentation  # noqa: E402
 
 from benchmarks.common import time_fn, write_result  # noqa: E402
+from jaxvision3d.depth import post_opt as P  # noqa: E402
+from jaxvision3d.depth import slic3d as S  # noqa: E402
 from jaxvision3d.eval import depth as depth_eval  # noqa: E402
-from jaxvision3d.postprocess import post_opt as P  # noqa: E402
-from jaxvision3d.postprocess import slic3d as S  # noqa: E402
 
 DATA = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_depth"
 SIZE = (640, 192)  # (W, H) for cv2

@@ -24,6 +24,32 @@ import ml_collections
 from jaxvision3d.train import loop
 
 
+def preset_config(
+    base: ml_collections.ConfigDict, presets: dict[str, dict[str, Any]], name: str
+) -> ml_collections.ConfigDict:
+    """``base`` with preset ``name``'s overrides applied (``{"data.batch_size": 2, ...}``).
+
+    Every override must name an existing field (a typo is an error, not a new field), and
+    ``preset`` is set to ``name``.
+
+    Raises:
+      ValueError: an unknown preset or override key.
+    """
+    if name not in presets:
+        raise ValueError(f"unknown preset {name!r}: {', '.join(presets)}")
+    c = ml_collections.ConfigDict(base.to_dict())
+    for dotted, value in presets[name].items():
+        *parents, leaf = dotted.split(".")
+        node = c
+        for part in parents:
+            node = node[part]
+        if leaf not in node:
+            raise ValueError(f"preset {name!r} overrides {dotted!r}, which the base config lacks")
+        node[leaf] = value
+    c.preset = name
+    return c
+
+
 def workdir_layout(workdir: str | pathlib.Path) -> dict[str, pathlib.Path]:
     """Create and return the standard run folders: ``figures/``, ``predictions/``, ``ckpt/``."""
     root = pathlib.Path(workdir)

@@ -48,14 +48,11 @@ bird's-eye point cloud), TensorBoard events and JSONL metrics per stage. Expecte
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import hashlib
 import json
 import math
 import pathlib
 import time
-from collections.abc import Sequence
 
 import cv2
 import jax
@@ -64,26 +61,18 @@ import ml_collections
 import numpy as np
 
 from experiments import common
-from jaxvision3d import viz
+from jaxvision3d import fsnet, viz
 from jaxvision3d.data import flow_masks, kitti360, kitti_odometry, kitti_raw, synthetic
 from jaxvision3d.data import loader as loader_lib
-from jaxvision3d.data import transforms as T
-from jaxvision3d.errors import FileFormatError, Jaxvision3dError
+from jaxvision3d.depth import post_opt
+from jaxvision3d.errors import Jaxvision3dError
 from jaxvision3d.eval import depth as depth_eval
 from jaxvision3d.geometry import cameras
-from jaxvision3d.losses import distill, photometric
-from jaxvision3d.models import fsnet, resnet
-from jaxvision3d.postprocess import post_opt
+from jaxvision3d.models import resnet
 from jaxvision3d.train import checkpoint, loop, optimizers
 from jaxvision3d.train import state as state_lib
 
-ENCODERS = {
-    "tiny": resnet.ResNetTiny,
-    "resnet18": resnet.ResNet18,
-    "resnet34": resnet.ResNet34,
-}
 DATA_CACHE = pathlib.Path(__file__).resolve().parents[1] / "runs" / "data"
-PRESETS = ("smoke", "demo", "kitti_raw", "kitti360", "nuscenes")
 STAGES = ("all", "teacher", "student", "eval")
 #: Post-optimisation variants evaluated every time (the thesis' ablation).
 POST_OPT_VARIANTS = {
@@ -97,32 +86,27 @@ POST_OPT_VARIANTS = {
 # =================================================================================================
 # Config
 # =================================================================================================
-def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    preset = arg or "demo"
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}: one of {PRESETS}")
-    paper = preset in ("kitti_raw", "kitti360", "nuscenes")
+def base_config() -> ml_collections.ConfigDict:
+    """The demo settings: synthetic posed sequences at CPU size. Presets override this."""
     c = ml_collections.ConfigDict()
-    c.preset = preset
+    c.preset = "demo"
     c.stage = "all"
-    c.seed = 0 if not paper else 123
+    c.seed = 0
 
     c.data = ml_collections.ConfigDict()
-    c.data.kind = {"kitti_raw": "kitti_raw", "kitti360": "kitti360"}.get(
-        preset, "kitti_odometry" if paper else "synthetic"
-    )
+    c.data.kind = "synthetic"  # or "kitti_odometry", "kitti_raw", "kitti360"
     # kitti_odometry: sequences/NN/..., poses/NN.txt; kitti_raw: the raw data root (date
     # folders); kitti360: the KITTI-360 root (calibration/, data_2d_raw/, data_poses/).
     c.data.root = ""
     c.data.cache_dir = str(DATA_CACHE)
-    c.data.camera = "nuscenes_front" if preset == "nuscenes" else "kitti"  # synthetic rig preset
+    c.data.camera = "kitti"  # synthetic rig preset
     c.data.camera_model = "pinhole"  # "pinhole" | "mei" | "kb" (fisheye: experiments.fsnet_fisheye)
-    c.data.image = {"kitti_raw": "image_02", "kitti360": "image_00"}.get(preset, "image_2")
-    c.data.render_size = {"smoke": (64, 192), "demo": (64, 224)}.get(preset, (192, 640))
-    c.data.num_sequences = {"smoke": 1, "demo": 8}.get(preset, 0)  # synthetic training sequences
-    c.data.frames_per_sequence = {"smoke": 6, "demo": 120}.get(preset, 0)
-    c.data.val_sequences_count = {"smoke": 1, "demo": 2}.get(preset, 0)  # synthetic, after train
-    c.data.val_frames_per_sequence = {"smoke": 5, "demo": 42}.get(preset, 0)
+    c.data.image = "image_2"
+    c.data.render_size = (64, 224)
+    c.data.num_sequences = 8  # synthetic training sequences
+    c.data.frames_per_sequence = 120
+    c.data.val_sequences_count = 2  # synthetic, after the training ones
+    c.data.val_frames_per_sequence = 42
     c.data.train_sequences = ()  # kitti_odometry: ids, e.g. (0, 1, 2)
     c.data.val_sequences = ()
     c.data.depth_folder = "depth_2"  # z-depth ground truth per sequence (uint16 / 256 m), 0 = none
@@ -137,33 +121,31 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.frame_offsets = (-1, 1)
     c.data.filter_static = True
     c.data.static_threshold = 0.03
-    c.data.input_size = {"smoke": (64, 192), "demo": (64, 224), "nuscenes": (288, 512)}.get(
-        preset, (192, 640)
-    )
-    c.data.warp_affine = paper  # RandomWarpAffine(scale 0.6-1.4, shift border 128)
-    c.data.mirror = preset != "smoke"
-    c.data.photometric = preset != "smoke"
+    c.data.input_size = (64, 224)
+    c.data.warp_affine = False  # RandomWarpAffine(scale 0.6-1.4, shift border 128)
+    c.data.mirror = True
+    c.data.photometric = True
     # Ego-vehicle mask: an image file (non-zero = usable pixel), "" for none, or "auto":
     # <root>/calibration/ego_mask_image_0X.png when it exists (the synthetic fisheye layout).
     c.data.ego_mask = ""
-    c.data.batch_size = {"smoke": 2, "demo": 8}.get(preset, 12)
-    c.data.num_workers = 0 if preset == "smoke" else 2
+    c.data.batch_size = 8
+    c.data.num_workers = 2
 
     c.model = ml_collections.ConfigDict()
-    c.model.encoder = {"smoke": "tiny"}.get(preset, "resnet18")
-    c.model.width = {"smoke": 8, "demo": 32}.get(preset, 64)  # encoder stem width (torchvision 64)
-    c.model.num_ch_dec = (4, 4, 8, 8, 16) if preset == "smoke" else (16, 32, 64, 128, 256)
+    c.model.encoder = "resnet18"
+    c.model.width = 32  # encoder stem width (torchvision 64)
+    c.model.num_ch_dec = (16, 32, 64, 128, 256)
     c.model.scales = (0, 1, 2, 3)
     c.model.head = "multichannel"  # ablations: "sigmoid" (monodepth2), "exp"
-    c.model.num_bins = 64 if preset == "nuscenes" else 16
+    c.model.num_bins = 16
     c.model.d_min = 0.5
     c.model.d_max = 100.0
-    c.model.base_fx = 369.0 if preset == "nuscenes" else 0.0  # 0: no camera-aware bins
+    c.model.base_fx = 0.0  # 0: no camera-aware bins
     c.model.depth_type = "z"  # "radial" for fisheye networks
     c.model.pretrained = ""  # torchvision-layout ImageNet weights for the encoder
 
     c.loss = ml_collections.ConfigDict()
-    c.loss.smoothness_weight = 1e-3 if preset in ("smoke", "demo") else 1e-5
+    c.loss.smoothness_weight = 1e-3
     c.loss.automask = True
     c.loss.overlap_penalty = 100.0
     c.loss.motion_mask = False  # the epipolar optical-flow mask (off in the reference configs)
@@ -172,29 +154,28 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.loss.distill_weight = 0.3
     c.loss.distill_space = "log"  # thesis; "depth" is the reference code's variant
 
-    steps = {"smoke": 2, "demo": 400}.get(preset, 0)
     c.optim = optimizers.default_config(
         name="adam",
-        lr=1e-4 if paper else 1e-3 if preset == "demo" else 1e-4,
+        lr=1e-3,
         grad_clip_norm=35.0,
-        schedule="step" if paper else "cosine",
-        unit="epochs" if paper else "steps",
+        schedule="cosine",
+        unit="steps",
         step_size=15,
         gamma=0.1,
-        t_max=max(steps, 1),
-        eta_min=5e-5 if preset == "demo" else 1e-5,
-        warmup=0 if preset == "smoke" or paper else 50,
+        t_max=400,
+        eta_min=5e-5,
+        warmup=50,
     )
     c.train = ml_collections.ConfigDict()
-    c.train.teacher_steps = steps  # 0 -> epochs * steps per epoch
-    c.train.student_steps = steps
+    c.train.teacher_steps = 400  # 0: epochs x steps per epoch
+    c.train.student_steps = 400
     c.train.epochs = 20
-    c.train.ckpt_every = {"smoke": 1, "demo": 250}.get(preset, 2000)
-    c.train.log_every = 1 if preset == "smoke" else 10
+    c.train.ckpt_every = 250
+    c.train.log_every = 10
 
     c.eval = ml_collections.ConfigDict()
     c.eval.model = "student"  # or "teacher"
-    c.eval.batch_size = 2 if preset == "smoke" else 6
+    c.eval.batch_size = 6
     c.eval.min_depth = depth_eval.MIN_DEPTH
     c.eval.max_depth = depth_eval.MAX_DEPTH
     c.eval.crop = "garg"  # Eigen / Garg crop; "" for none
@@ -205,8 +186,79 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval.lambda2 = post_opt.LAMBDA2
     c.eval.slic_grid = (10, 18)
     c.eval.slic_iters = 3
-    c.eval.num_figures = 1 if preset == "smoke" else 4
+    c.eval.num_figures = 4
     return c
+
+
+#: The paper settings shared by the real-data presets (reference ``configs/kitti_wpose_example``).
+_PAPER = {
+    "seed": 123,
+    "data.render_size": (192, 640),
+    "data.num_sequences": 0,
+    "data.frames_per_sequence": 0,
+    "data.val_sequences_count": 0,
+    "data.val_frames_per_sequence": 0,
+    "data.input_size": (192, 640),
+    "data.warp_affine": True,
+    "data.batch_size": 12,
+    "model.width": 64,
+    "loss.smoothness_weight": 1e-5,
+    "optim.lr": 1e-4,
+    "optim.schedule": "step",
+    "optim.unit": "epochs",
+    "optim.t_max": 1,
+    "optim.eta_min": 1e-5,
+    "optim.warmup": 0,
+    "train.teacher_steps": 0,
+    "train.student_steps": 0,
+    "train.ckpt_every": 2000,
+}
+
+#: Each preset, read as a whole: what it changes in `base_config` (the demo).
+PRESETS: dict[str, dict] = {
+    "smoke": {
+        "data.render_size": (64, 192),
+        "data.num_sequences": 1,
+        "data.frames_per_sequence": 6,
+        "data.val_sequences_count": 1,
+        "data.val_frames_per_sequence": 5,
+        "data.input_size": (64, 192),
+        "data.mirror": False,
+        "data.photometric": False,
+        "data.batch_size": 2,
+        "data.num_workers": 0,
+        "model.encoder": "tiny",
+        "model.width": 8,
+        "model.num_ch_dec": (4, 4, 8, 8, 16),
+        "optim.lr": 1e-4,
+        "optim.t_max": 2,
+        "optim.eta_min": 1e-5,
+        "optim.warmup": 0,
+        "train.teacher_steps": 2,
+        "train.student_steps": 2,
+        "train.ckpt_every": 1,
+        "train.log_every": 1,
+        "eval.batch_size": 2,
+        "eval.num_figures": 1,
+    },
+    "demo": {},
+    "kitti_raw": {**_PAPER, "data.kind": "kitti_raw", "data.image": "image_02"},
+    "kitti360": {**_PAPER, "data.kind": "kitti360", "data.image": "image_00"},
+    # nuScenes sweeps converted to the odometry layout; camera-aware bins (base_fx 369, 64 bins).
+    "nuscenes": {
+        **_PAPER,
+        "data.kind": "kitti_odometry",
+        "data.camera": "nuscenes_front",
+        "data.input_size": (288, 512),
+        "model.num_bins": 64,
+        "model.base_fx": 369.0,
+    },
+}
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    """``base_config()`` with the overrides of preset ``arg`` (default ``demo``)."""
+    return common.preset_config(base_config(), PRESETS, arg or "demo")
 
 
 # =================================================================================================
@@ -316,21 +368,6 @@ def open_sequences(cfg, split: str) -> list:
     ]
 
 
-def camera_arrays(camera: cameras.Camera) -> tuple[np.ndarray, np.ndarray]:
-    """``(K (3, 3), dist (5,))`` of a camera: the arrays a batch carries (see
-    :func:`batch_camera`)."""
-    K = np.asarray(camera.K, np.float64)
-    if isinstance(camera, cameras.Pinhole):
-        dist = np.zeros(5)
-    elif isinstance(camera, cameras.MeiUnified):
-        dist = np.array([camera.xi, camera.k1, camera.k2, camera.p1, camera.p2], np.float64)
-    elif isinstance(camera, cameras.KannalaBrandt):
-        dist = np.array([camera.k1, camera.k2, camera.k3, camera.k4, 0.0], np.float64)
-    else:
-        raise Jaxvision3dError(f"unsupported camera {type(camera).__name__}")
-    return K, dist.astype(np.float32)
-
-
 def sequence_camera(cfg, seq) -> tuple[np.ndarray, np.ndarray]:
     """``(K, dist)`` of a sequence's camera at its image size.
 
@@ -341,7 +378,7 @@ def sequence_camera(cfg, seq) -> tuple[np.ndarray, np.ndarray]:
     (:func:`~jaxvision3d.geometry.cameras.kannala_brandt_from_mei`).
     """
     if hasattr(seq, "camera") and isinstance(seq.camera, cameras.MeiUnified | cameras.Pinhole):
-        return camera_arrays(seq.camera)
+        return fsnet.camera_arrays(seq.camera)
     model = cfg.data.camera_model
     if model == "pinhole":
         return np.asarray(seq.K, np.float64), np.zeros(5, np.float32)
@@ -355,143 +392,10 @@ def sequence_camera(cfg, seq) -> tuple[np.ndarray, np.ndarray]:
             )
         if model == "kb":  # the OpenCV fisheye model fitted to the Mei calibration
             cam, _ = cameras.kannala_brandt_from_mei(cam)
-        return camera_arrays(cam)
+        return fsnet.camera_arrays(cam)
     raise Jaxvision3dError(
         f"camera_model {model!r}: pinhole, mei or kb (from the Mei calibration yaml)"
     )
-
-
-class FrameDataset:
-    """Target frames of several sequences as transform-ready samples.
-
-    Training samples: ``image`` (target), ``frames`` {source name: image}, ``K``, ``dist`` (5,),
-    ``T_src_tgt`` {source name: (4, 4)}, ``valid_mask`` and optionally ``motion_mask``.
-    Evaluation samples (``eval_maps=True``): ``image``, ``K``, ``dist``, ``valid_mask`` and the
-    ground truth ``gt`` (depth; metres, 0 = none) and ``vo`` (sparse VO depth) at the native size,
-    kept out of the transforms under the ``eval/`` prefix, plus ``name``.
-    """
-
-    def __init__(
-        self,
-        sequences: Sequence,
-        *,
-        cams: Sequence[tuple[np.ndarray, np.ndarray]],
-        ego_mask: np.ndarray | None = None,
-        eval_maps: dict | None = None,
-        every: int = 1,
-    ):
-        self.sequences = list(sequences)
-        self.cams = list(cams)
-        self.ego_mask = ego_mask
-        self.eval_maps = eval_maps
-        self.index = [
-            (s, i) for s, seq in enumerate(self.sequences) for i in range(0, len(seq), every)
-        ]
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def _map(self, seq, folder: str, frame: int, scale: float) -> np.ndarray:
-        if hasattr(seq, "sequence_dir"):  # odometry layout: 6-digit names
-            path = seq.sequence_dir / folder / f"{frame:06d}.png"
-        else:  # KITTI raw drives: 10-digit names
-            path = seq.drive_dir / folder / f"{frame:010d}.png"
-        return read_depth_map(path, scale)
-
-    def __getitem__(self, i: int) -> dict:
-        s, j = self.index[i]
-        seq = self.sequences[s]
-        raw = seq[j]
-        image = raw["image"]["cur"]
-        K, dist = self.cams[s]
-        out = {
-            "image": image,
-            "K": K.copy(),
-            "dist": dist.copy(),
-            "valid_mask": (
-                np.asarray(raw["mask"], np.uint8)  # KITTI-360 drives with a mask
-                if "mask" in raw
-                else np.ones(image.shape[:2], np.uint8)
-                if self.ego_mask is None
-                else self.ego_mask.astype(np.uint8)
-            ),
-        }
-        names = [k for k in raw["image"] if k not in ("cur", "stereo")]
-        if names:
-            out["frames"] = {k: raw["image"][k] for k in names}
-            out["T_src_tgt"] = {k: raw["T_src_tgt"][k] for k in names}
-        if "motion_mask" in raw:  # flow_masks.MotionMaskedDataset: moving in any source
-            masks = raw["motion_mask"]
-            out["motion_mask"] = np.any(np.stack([masks[k] for k in names]), 0).astype(np.uint8)
-        if self.eval_maps is not None:
-            frame = int(raw["frame"])
-            for key, (folder, scale) in self.eval_maps.items():
-                if key == "gt" and "depth" in raw:  # readers that load their ground truth
-                    out["eval/gt"] = np.asarray(raw["depth"], np.float32)
-                elif folder:
-                    out[f"eval/{key}"] = self._map(seq, folder, frame, scale)
-                else:
-                    out[f"eval/{key}"] = np.zeros(image.shape[:2], np.float32)
-            out["eval/image"] = image
-            out["name"] = f"{sequence_name(seq)}/{frame:06d}"
-        return out
-
-
-def sequence_name(seq) -> str:
-    """A short name of a sequence / drive for file names and logs."""
-    for attr in ("sequence", "drive"):
-        if getattr(seq, attr, None):
-            return str(getattr(seq, attr)).replace("/", "_")
-    return pathlib.Path(seq.drive_dir).name
-
-
-def read_depth_map(path: pathlib.Path, scale: float) -> np.ndarray:
-    """A uint16 depth PNG as float32 metres (``value / scale``; 0 = none).
-
-    Raises:
-      FileFormatError: a missing file, or one that is not a single-channel uint16 PNG.
-    """
-    if not path.is_file():
-        raise FileFormatError("depth map not found", path=str(path))
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
-        raise FileFormatError("expected a single-channel uint16 PNG", path=str(path))
-    return raw.astype(np.float32) / np.float32(scale)
-
-
-@dataclasses.dataclass(frozen=True, repr=False)
-class RandomSequenceMirror(T.Transform):
-    """:func:`transforms.mirror` (poses conjugated) with probability ``prob``; for a Mei camera
-    the tangential ``p2`` (``dist[4]``) changes sign, as the mirrored lens requires."""
-
-    prob: float = 0.5
-    model: str = "pinhole"
-
-    random = True
-
-    def apply(self, sample, rng):
-        if rng.random() >= self.prob:
-            return dict(sample)
-        out = T.mirror(sample)
-        if self.model == "mei":  # Kannala-Brandt is radially symmetric: unchanged
-            out["dist"] = sample["dist"] * np.array([1, 1, 1, 1, -1], np.float32)
-        return out
-
-
-def make_transforms(cfg, *, train: bool) -> T.Compose:
-    h, w = cfg.data.input_size
-    steps: list = [T.ConvertToFloat()]
-    if train and cfg.data.warp_affine:
-        steps.append(T.RandomWarpAffine(width=w, height=h))
-    else:
-        steps.append(T.Resize(h, w, fit="stretch"))
-    if train and cfg.data.mirror:
-        steps.append(RandomSequenceMirror(0.5, cfg.data.camera_model))
-    steps.append(T.KeepOriginal())  # photometric targets: /255, no colour augmentation
-    if train and cfg.data.photometric:
-        steps.append(T.RandomColorJitter())
-    steps.append(T.Normalize())
-    return T.Compose(steps)
 
 
 def load_ego_mask(cfg, seq, size: tuple[int, int]) -> np.ndarray | None:
@@ -524,7 +428,7 @@ def with_motion_masks(cfg, seq):
     return flow_masks.MotionMaskedDataset(seq, cache)
 
 
-def frame_dataset(cfg, split: str) -> FrameDataset:
+def frame_dataset(cfg, split: str) -> fsnet.FrameDataset:
     """The training (``"train"``: with sources and motion masks) or validation (``"val"``: with
     the ground-truth and VO maps) frames."""
     seqs = open_sequences(cfg, split)
@@ -532,7 +436,7 @@ def frame_dataset(cfg, split: str) -> FrameDataset:
     train = split == "train"
     cams = [sequence_camera(cfg, s) for s in seqs]
     ego_mask = load_ego_mask(cfg, seqs[0], size)
-    return FrameDataset(
+    return fsnet.FrameDataset(
         [with_motion_masks(cfg, s) for s in seqs] if train else seqs,
         cams=cams,
         ego_mask=ego_mask,
@@ -541,11 +445,11 @@ def frame_dataset(cfg, split: str) -> FrameDataset:
     )
 
 
-def train_dataset(cfg) -> FrameDataset:
+def train_dataset(cfg) -> fsnet.FrameDataset:
     return frame_dataset(cfg, "train")
 
 
-def eval_dataset(cfg) -> FrameDataset:
+def eval_dataset(cfg) -> fsnet.FrameDataset:
     return frame_dataset(cfg, "val")
 
 
@@ -555,108 +459,6 @@ def eval_maps(cfg) -> dict:
     if cfg.data.distance_folder:
         maps["gt_radial"] = (cfg.data.distance_folder, 256.0)
     return maps
-
-
-def device_batch(batch: dict) -> dict:
-    """The arrays the train step takes (sources stacked along axis 1 in sorted name order)."""
-    names = sorted(batch["frames"])
-    mask = np.asarray(batch["valid_mask"], np.float32)
-    if "motion_mask" in batch:
-        mask = mask * (1.0 - np.asarray(batch["motion_mask"], np.float32))
-    return {
-        "image": np.asarray(batch["image"], np.float32),
-        "target": np.asarray(batch["original_image"], np.float32),
-        "sources": np.stack([batch["original_frames"][k] for k in names], 1).astype(np.float32),
-        "T_src_tgt": np.stack([batch["T_src_tgt"][k] for k in names], 1).astype(np.float32),
-        "K": np.asarray(batch["K"], np.float32),
-        "dist": np.asarray(batch["dist"], np.float32),
-        "mask": mask,
-    }
-
-
-# =================================================================================================
-# Model and losses
-# =================================================================================================
-def make_model(cfg, *, student: bool = False) -> fsnet.FSNet:
-    m = cfg.model
-    return fsnet.FSNet(
-        encoder=functools.partial(ENCODERS[m.encoder], width=m.width),
-        num_ch_dec=tuple(m.num_ch_dec),
-        scales=tuple(m.scales),
-        head=m.head,
-        num_bins=m.num_bins,
-        d_min=m.d_min,
-        d_max=m.d_max,
-        base_fx=m.base_fx or None,
-        uncertainty=student,
-    )
-
-
-def batch_camera(model: str, K: jax.Array, dist: jax.Array) -> cameras.Camera:
-    """A camera pytree from ``K (..., 3, 3)`` and ``dist (..., 5)`` (leaves of shape ``...``)."""
-    K, dist = jnp.asarray(K), jnp.asarray(dist)
-    fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
-    if model == "pinhole":
-        return cameras.Pinhole(fx=fx, fy=fy, cx=cx, cy=cy)
-    if model == "mei":  # dist = xi, k1, k2, p1, p2
-        xi, k1, k2, p1, p2 = (dist[..., i] for i in range(5))
-        return cameras.MeiUnified(fx=fx, fy=fy, cx=cx, cy=cy, xi=xi, k1=k1, k2=k2, p1=p1, p2=p2)
-    if model == "kb":  # dist = k1, k2, k3, k4, unused
-        k1, k2, k3, k4 = (dist[..., i] for i in range(4))
-        return cameras.KannalaBrandt(fx=fx, fy=fy, cx=cx, cy=cy, k1=k1, k2=k2, k3=k3, k4=k4)
-    raise Jaxvision3dError(f"unknown camera_model {model!r}: pinhole, mei or kb")
-
-
-def make_loss_fn(cfg, model, *, student: bool):
-    def loss_fn(params, batch_stats, batch, key):
-        out, updates = model.apply(
-            {"params": params, "batch_stats": batch_stats},
-            batch["image"],
-            batch["K"][:, 0, 0],
-            train=True,
-            mutable=["batch_stats"],
-        )
-        cam = batch_camera(cfg.data.camera_model, batch["K"], batch["dist"])
-        S = batch["sources"].shape[1]
-        loss, terms = photometric.photometric_loss(
-            batch["target"],
-            [batch["sources"][:, s] for s in range(S)],
-            out["depth"],
-            cam,
-            [batch["T_src_tgt"][:, s] for s in range(S)],
-            depth_type=cfg.model.depth_type,
-            mask=batch["mask"],
-            overlap_penalty=cfg.loss.overlap_penalty or None,
-            automask=cfg.loss.automask,
-            key=key,
-            smoothness_weight=cfg.loss.smoothness_weight,
-        )
-        terms = {k: v for k, v in terms.items() if "/" not in k and k != "total"}
-        if student:
-            d_loss, d_terms = distill.distillation_loss(
-                out["depth"],
-                batch["teacher_depth"],
-                out["uncertainty"],
-                space=cfg.loss.distill_space,
-                weight=cfg.loss.distill_weight,
-                mask=batch["mask"],
-            )
-            loss = loss + d_loss
-            terms["distill"] = d_terms["distill"]
-            terms["sigma_mean"] = d_terms["sigma_mean"]
-        return loss, (terms, updates["batch_stats"])
-
-    return loss_fn
-
-
-def make_depth_fn(model):
-    """``depth_fn(variables, image, fx) -> {scale: (B, h, w)}`` (inference mode), jitted."""
-
-    @jax.jit
-    def depth_fn(variables, image, fx):
-        return model.apply(variables, image, fx, train=False)["depth"]
-
-    return depth_fn
 
 
 # =================================================================================================
@@ -680,7 +482,7 @@ def train_stage(cfg, stage: str, workdir: pathlib.Path, *, teacher=None) -> dict
     loader = loader_lib.Loader(
         dataset,
         batch_size=cfg.data.batch_size,
-        transform=make_transforms(cfg, train=True),
+        transform=fsnet.make_transforms(cfg, train=True),
         seed=cfg.seed + (7 if student else 0),
         shuffle=True,
         drop_last=True,
@@ -695,25 +497,27 @@ def train_stage(cfg, stage: str, workdir: pathlib.Path, *, teacher=None) -> dict
     num_steps = cfg.train.student_steps if student else cfg.train.teacher_steps
     num_steps = num_steps or cfg.train.epochs * steps_per_epoch
 
-    convert = device_batch
+    convert = fsnet.device_batch
     if student:
         if teacher is None:
             raise Jaxvision3dError("the student stage needs the trained teacher")
-        teacher_fn = make_depth_fn(make_model(cfg))
+        teacher_fn = fsnet.make_depth_fn(fsnet.make_model(cfg))
 
         def convert(batch):
-            b = device_batch(batch)
+            b = fsnet.device_batch(batch)
             b["teacher_depth"] = teacher_fn(teacher, b["image"], b["K"][:, 0, 0])
             return b
 
-    model = make_model(cfg, student=student)
+    model = fsnet.make_model(cfg, student=student)
     key = jax.random.key(cfg.seed + (1 if student else 0))
-    sample = device_batch(loader.get_batch(0, 0))
+    sample = fsnet.device_batch(loader.get_batch(0, 0))
     variables = _init_variables(cfg, model, sample, jax.random.fold_in(key, 1))
     tx, schedule = optimizers.make_optimizer(cfg.optim, steps_per_epoch=steps_per_epoch)
     state = state_lib.create_train_state(variables, tx)
     step_fn = jax.jit(
-        loop.make_train_step(make_loss_fn(cfg, model, student=student), tx, lr_schedule=schedule),
+        loop.make_train_step(
+            fsnet.make_loss_fn(cfg, model, student=student), tx, lr_schedule=schedule
+        ),
         donate_argnums=(0,),
     )
     state = common.fit_on_loader(
@@ -738,7 +542,7 @@ def restore_stage(cfg, stage: str, workdir: pathlib.Path) -> dict:
             f"no {stage} checkpoint in {ckpt_dir}: run --config.stage={stage} (or all) first"
         )
     h, w = cfg.data.input_size
-    model = make_model(cfg, student=stage == "student")
+    model = fsnet.make_model(cfg, student=stage == "student")
     # The restore target only needs the structure: initialise on a blank input.
     variables = model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)), jnp.ones((1,)), train=False)
     tx, _ = optimizers.make_optimizer(cfg.optim, steps_per_epoch=1)
@@ -762,7 +566,7 @@ def to_eval_depth(cfg, pred: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.
     if cfg.model.depth_type == "z":
         return pred
     H, W = pred.shape
-    cam = batch_camera(cfg.data.camera_model, K, dist)
+    cam = fsnet.batch_camera(cfg.data.camera_model, K, dist)
     rays, valid = cam.unproject(cameras.pixel_grid(H, W))
     z = np.asarray(rays[..., 2]) * pred
     return np.where(np.asarray(valid) & (z > 0), z, 0.0).astype(np.float32)
@@ -788,8 +592,8 @@ def evaluate(cfg, model, variables, workdir: pathlib.Path, *, figures_dir: pathl
     """Eigen-protocol depth errors on the validation frames, full scale and median-scaled, with
     the post-optimisation variants of :data:`POST_OPT_VARIANTS` (when VO depth is present)."""
     dataset = eval_dataset(cfg)
-    transform = make_transforms(cfg, train=False)
-    depth_fn = make_depth_fn(model)
+    transform = fsnet.make_transforms(cfg, train=False)
+    depth_fn = fsnet.make_depth_fn(model)
     evals = {"": evaluator(cfg)}
     if cfg.data.distance_folder:
         evals["radial"] = evaluator(cfg)
@@ -899,7 +703,7 @@ def draw_figure(cfg, sample: dict, pred: np.ndarray, corrected, out: pathlib.Pat
 
     K = np.asarray(sample["K"], np.float64)
     H, W = pred.shape
-    cam = batch_camera(cfg.data.camera_model, K, sample["dist"])
+    cam = fsnet.batch_camera(cfg.data.camera_model, K, sample["dist"])
     grid = cameras.pixel_grid(H, W)
     clouds = []
     for d in (gt, pred):
@@ -950,7 +754,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, extra
         if variables is None:
             folder = student_dir if which == "student" else teacher_dir
             variables = restore_stage(cfg, which, folder)
-        model = make_model(cfg, student=which == "student")
+        model = fsnet.make_model(cfg, student=which == "student")
         metrics.update(evaluate(cfg, model, variables, wd, figures_dir=dirs["figures"]))
         if extra_eval is not None:
             metrics.update(extra_eval(cfg, model, variables, dirs))

@@ -40,8 +40,9 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from experiments import common, fsnet
-from jaxvision3d import viz
+from experiments import common
+from experiments import fsnet as fsnet_experiment
+from jaxvision3d import fsnet, io, viz
 from jaxvision3d.data import transforms as T
 from jaxvision3d.eval import depth as depth_eval
 from jaxvision3d.geometry import cameras
@@ -56,7 +57,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     preset = arg or "demo"
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: one of {PRESETS}")
-    c = fsnet.get_config({"kitti360": "kitti360"}.get(preset, preset))
+    c = fsnet_experiment.get_config({"kitti360": "kitti360"}.get(preset, preset))
     c.preset = preset
     c.data.kind = "kitti360" if preset == "kitti360" else "synthetic"
     c.data.camera = "kitti360_fisheye"
@@ -98,7 +99,7 @@ def real_kitti360_camera(sample_json: pathlib.Path) -> tuple[cameras.MeiUnified,
 def run_real_frame(cfg, model, variables, folder: pathlib.Path, figures: pathlib.Path) -> dict:
     """Predicts the ray distance of the real KITTI-360 fisheye frame; figure and metrics."""
     cam, size = real_kitti360_camera(folder / "kitti360_sample.json")
-    image = cv2.cvtColor(cv2.imread(str(folder / "kitti360_rgb.png")), cv2.COLOR_BGR2RGB)
+    image = io.read_image(folder / "kitti360_rgb.png")
     if image.shape[:2] != size:
         raise ValueError(f"{folder}: image is {image.shape[:2]}, calibration says {size}")
     gt = depth_eval.read_depth_png(folder / "kitti360_depth.png")  # ray distance (see PROVENANCE)
@@ -113,9 +114,9 @@ def run_real_frame(cfg, model, variables, folder: pathlib.Path, figures: pathlib
     rays, valid = cam.unproject(cameras.pixel_grid(*size))
     valid = np.asarray(valid)
     pred = np.where(valid, pred, 0.0).astype(np.float32)
-    ev = fsnet.evaluator(cfg)  # Eigen caps, no crop (the fisheye presets)
+    ev = fsnet_experiment.evaluator(cfg)  # Eigen caps, no crop (the fisheye presets)
     ev.add(np.where(valid, gt, 0.0), np.maximum(pred, 1e-3), name="kitti360_real")
-    metrics = fsnet.depth_metrics(ev, "kitti360_real")
+    metrics = fsnet_experiment.depth_metrics(ev, "kitti360_real")
     z = np.where(valid, np.asarray(rays[..., 2]) * pred, 0.0)
     small = (512, 512)
     strip = np.concatenate(
@@ -137,7 +138,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
             return {}
         return run_real_frame(cfg, model, variables, real, dirs["figures"])
 
-    return fsnet.train_and_evaluate(config, workdir, extra_eval=real_frame)
+    return fsnet_experiment.train_and_evaluate(config, workdir, extra_eval=real_frame)
 
 
 if __name__ == "__main__":

@@ -29,10 +29,6 @@ Expected results are recorded in ``benchmarks/results/gac_mono3d_demo.json`` (se
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-import hashlib
-import json
 import pathlib
 import time
 
@@ -43,27 +39,14 @@ import ml_collections
 import numpy as np
 
 from experiments import common
-from jaxvision3d import anchors as anchors_lib
-from jaxvision3d import viz
+from jaxvision3d import gac, viz
 from jaxvision3d.data import kitti, synthetic
 from jaxvision3d.data import loader as loader_lib
-from jaxvision3d.data import transforms as T
 from jaxvision3d.eval import kitti_object
-from jaxvision3d.losses import detection
-from jaxvision3d.models import mono3d, resnet
-from jaxvision3d.postprocess import gac_postprocess
+from jaxvision3d.models import resnet
 from jaxvision3d.train import loop, optimizers
 from jaxvision3d.train import state as state_lib
 
-BACKBONES = {
-    "tiny": resnet.ResNetTiny,
-    "resnet18": resnet.ResNet18,
-    "resnet34": resnet.ResNet34,
-    "resnet50": resnet.ResNet50,
-    "resnet101": resnet.ResNet101,
-}
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 DATA_CACHE = pathlib.Path(__file__).resolve().parents[1] / "runs" / "data"
 SHARED_KITTI = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_object"
 
@@ -71,43 +54,41 @@ SHARED_KITTI = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" /
 # =================================================================================================
 # Config
 # =================================================================================================
-def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    preset = arg or "demo"
-    if preset not in ("smoke", "demo", "bench", "kitti"):
-        raise ValueError(f"unknown preset {preset!r}: smoke, demo, bench or kitti")
+def base_config() -> ml_collections.ConfigDict:
+    """The demo settings: the embedded synthetic world at CPU size. Presets override this."""
     c = ml_collections.ConfigDict()
-    c.preset = preset
+    c.preset = "demo"
     c.seed = 0
 
     c.data = ml_collections.ConfigDict()
-    c.data.kind = "kitti" if preset == "kitti" else "synthetic"
+    c.data.kind = "synthetic"  # or "kitti"
     c.data.root = ""  # KITTI object folder holding training/; synthetic: generated under cache
     c.data.cache_dir = str(DATA_CACHE)
-    c.data.num_frames = {"smoke": 8, "demo": 900, "bench": 3000, "kitti": 0}[preset]
+    c.data.num_frames = 900  # synthetic frames rendered (train + val)
     c.data.val_fraction = 0.2
-    c.data.render_size = (160, 512) if preset != "smoke" else (96, 320)
+    c.data.render_size = (160, 512)
     c.data.camera = "kitti"
     c.data.train_split = ""  # a split file (ids); synthetic: ImageSets/train.txt
     c.data.val_split = ""
     c.data.classes = ("Car",)
-    c.data.use_right_image = preset == "kitti"
+    c.data.use_right_image = False
     c.data.is_reproject = True
     c.data.max_occlusion = 2
     c.data.min_z = 3.0
-    c.data.crop_top = 100 if preset == "kitti" else 0
-    c.data.input_size = {"smoke": (96, 320), "kitti": (288, 1280)}.get(preset, (160, 512))
-    c.data.mirror = preset != "smoke"
-    c.data.photometric = preset != "smoke"
+    c.data.crop_top = 0
+    c.data.input_size = (160, 512)
+    c.data.mirror = True
+    c.data.photometric = True
     c.data.max_objects = 32
-    c.data.batch_size = {"smoke": 2, "demo": 8, "bench": 8, "kitti": 8}[preset]
-    c.data.num_workers = 0 if preset == "smoke" else 2
+    c.data.batch_size = 8
+    c.data.num_workers = 2
 
     c.model = ml_collections.ConfigDict()
-    c.model.backbone = {"smoke": "tiny", "kitti": "resnet101"}.get(preset, "resnet18")
-    c.model.width = {"smoke": 8, "kitti": 64}.get(preset, 32)  # stem width (torchvision: 64)
+    c.model.backbone = "resnet18"
+    c.model.width = 32  # stem width (torchvision: 64)
     c.model.neck = "gac"  # ablations: "plain", "disparity"
-    c.model.cls_features = {"smoke": 16, "kitti": 512}.get(preset, 128)
-    c.model.reg_features = {"smoke": 16, "kitti": 0}.get(preset, 128)  # 0: backbone width
+    c.model.cls_features = 128
+    c.model.reg_features = 128  # 0: the backbone width
     c.model.dropout = 0.3
     c.model.pretrained = ""  # torchvision-layout ImageNet weights (.pth with torch, .npz)
 
@@ -123,42 +104,100 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.anchors.bg_iou = 0.4
     c.anchors.low_quality = False
     c.anchors.orientation = "sin2a_cos2a"
-    c.anchors.min_samples = 2 if preset == "smoke" else 10
+    c.anchors.min_samples = 10
 
     c.loss = ml_collections.ConfigDict()
     c.loss.balance_weight = 20.0
 
-    steps = {"smoke": 3, "demo": 800, "bench": 6000, "kitti": 0}[preset]
     c.optim = optimizers.default_config(
         name="adam",
-        lr=1e-4 if preset == "kitti" else 5e-4,
-        grad_clip_norm=0.1 if preset == "kitti" else 1.0,
+        lr=5e-4,
+        grad_clip_norm=1.0,
         schedule="cosine",
-        unit="epochs" if preset == "kitti" else "steps",
-        t_max=30 if preset == "kitti" else steps,
-        eta_min=3e-5 if preset == "kitti" else 2e-5,
-        warmup=0 if preset in ("smoke", "kitti") else 100,
+        unit="steps",
+        t_max=800,
+        eta_min=2e-5,
+        warmup=100,
     )
     c.train = ml_collections.ConfigDict()
-    c.train.num_steps = steps  # kitti: 0 -> epochs * steps per epoch
+    c.train.num_steps = 800  # 0: epochs x steps per epoch
     c.train.epochs = 30
-    c.train.ckpt_every = {"smoke": 2, "demo": 500, "bench": 2000, "kitti": 2000}[preset]
-    c.train.log_every = 1 if preset == "smoke" else 20
+    c.train.ckpt_every = 500
+    c.train.log_every = 20
 
     c.eval = ml_collections.ConfigDict()
     # The reference keeps scores > 0.75 (and writes > 0.4); a lower threshold traces the whole
     # precision-recall curve, which is what AP measures.
-    c.eval.score_threshold = 0.75 if preset == "kitti" else 0.05
+    c.eval.score_threshold = 0.05
     c.eval.nms_iou = 0.5
     c.eval.max_detections = 50
     c.eval.hill_climb = True
     c.eval.batch_size = 4
-    c.eval.num_figures = 2 if preset == "smoke" else 6
+    c.eval.num_figures = 6
     c.eval.figure_score = 0.5  # detections drawn in the figures
     # Also run the trained model on these real KITTI object frames (folder holding training/);
     # skipped when absent. The default is the project's shared sample of four labelled frames.
-    c.eval.real_kitti_root = "" if preset == "kitti" else str(SHARED_KITTI)
+    c.eval.real_kitti_root = str(SHARED_KITTI)
     return c
+
+
+#: Each preset, read as a whole: what it changes in `base_config` (the demo).
+PRESETS: dict[str, dict] = {
+    "smoke": {
+        "data.num_frames": 8,
+        "data.render_size": (96, 320),
+        "data.input_size": (96, 320),
+        "data.mirror": False,
+        "data.photometric": False,
+        "data.batch_size": 2,
+        "data.num_workers": 0,
+        "model.backbone": "tiny",
+        "model.width": 8,
+        "model.cls_features": 16,
+        "model.reg_features": 16,
+        "anchors.min_samples": 2,
+        "optim.t_max": 3,
+        "optim.warmup": 0,
+        "train.num_steps": 3,
+        "train.ckpt_every": 2,
+        "train.log_every": 1,
+        "eval.num_figures": 2,
+    },
+    "demo": {},
+    "bench": {
+        "data.num_frames": 3000,
+        "optim.t_max": 6000,
+        "train.num_steps": 6000,
+        "train.ckpt_every": 2000,
+    },
+    # The reference's KITTI settings (visualDet3D GroundAwareYolo3D config).
+    "kitti": {
+        "data.kind": "kitti",
+        "data.num_frames": 0,
+        "data.use_right_image": True,
+        "data.crop_top": 100,
+        "data.input_size": (288, 1280),
+        "model.backbone": "resnet101",
+        "model.width": 64,
+        "model.cls_features": 512,
+        "model.reg_features": 0,
+        "optim.lr": 1e-4,
+        "optim.grad_clip_norm": 0.1,
+        "optim.unit": "epochs",
+        "optim.t_max": 30,
+        "optim.eta_min": 3e-5,
+        "optim.warmup": 0,
+        "train.num_steps": 0,
+        "train.ckpt_every": 2000,
+        "eval.score_threshold": 0.75,
+        "eval.real_kitti_root": "",
+    },
+}
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    """``base_config()`` with the overrides of preset ``arg`` (default ``demo``)."""
+    return common.preset_config(base_config(), PRESETS, arg or "demo")
 
 
 # =================================================================================================
@@ -193,223 +232,9 @@ def dataset_splits(cfg) -> tuple[pathlib.Path, list[str], list[str]]:
     return root / "training", kitti.read_split_file(train_split), kitti.read_split_file(val_split)
 
 
-def make_transforms(cfg, *, train: bool) -> T.Compose:
-    h, w = cfg.data.input_size
-    steps: list = [T.ConvertToFloat()]
-    if train and cfg.data.photometric:
-        steps.append(T.PhotometricDistort())
-    if cfg.data.crop_top:
-        steps.append(T.CropTop(top=cfg.data.crop_top))
-    steps.append(T.Resize(h, w))
-    if train and cfg.data.mirror:
-        steps.append(T.RandomMirror(0.5))
-    steps.append(T.Normalize(mean=IMAGENET_MEAN, std=IMAGENET_STD))
-    return T.Compose(steps)
-
-
-def make_dataset(cfg, folder, ids, *, train: bool):
-    return loader_lib.KittiObjectDataset(
-        folder,
-        ids=ids,
-        classes=tuple(cfg.data.classes),
-        use_right_image=bool(train and cfg.data.use_right_image),
-        is_reproject=cfg.data.is_reproject if train else False,
-        max_occlusion=cfg.data.max_occlusion if train else None,
-        min_z=cfg.data.min_z if train else None,
-        skip_empty=False,
-    )
-
-
-BATCH_KEYS = (
-    "image",
-    "P2",
-    "boxes_2d",
-    "boxes_3d",
-    "alpha",
-    "classes",
-    "object_mask",
-    "batch_mask",
-)
-
-
-def device_batch(batch: dict) -> dict:
-    out = {k: np.asarray(batch[k]) for k in BATCH_KEYS}
-    out["image"] = out["image"].astype(np.float32)
-    out["P2"] = out["P2"].astype(np.float32)
-    out["classes"] = out["classes"].astype(np.int32)
-    return out
-
-
-# =================================================================================================
-# Anchors and priors
-# =================================================================================================
-def scales(cfg) -> tuple[float, ...]:
-    return tuple(2.0 ** (i / 4.0) for i in range(cfg.anchors.num_scales))
-
-
-def compute_priors(cfg, dataset, anchors: np.ndarray, cache: pathlib.Path):
-    """Per-bin priors over the training set seen through the test transforms (no mirror)."""
-
-    def compute():
-        transform = make_transforms(cfg, train=False)
-        samples = [transform(dataset[i]) for i in range(len(dataset))]
-        batch = loader_lib.collate(samples, max_objects=cfg.data.max_objects, overflow="truncate")
-        boxes3d = batch["boxes_3d"]
-        return anchors_lib.compute_anchor_priors(
-            anchors,
-            batch["boxes_2d"],
-            boxes3d[..., 2],
-            batch["alpha"],
-            batch["classes"],
-            batch["object_mask"],
-            len(cfg.data.classes),
-            gt_dims=boxes3d[..., [4, 3, 5]],  # [w, h, l]
-            fg_iou=cfg.anchors.fg_iou,
-            min_samples=cfg.anchors.min_samples,
-            orientation=cfg.anchors.orientation,
-            base_size=cfg.anchors.base_size,
-            ratios=tuple(cfg.anchors.ratios),
-            scales=scales(cfg),
-        )
-
-    return anchors_lib.cached_anchor_priors(cache, compute)
-
-
-# =================================================================================================
-# Model, train step, inference
-# =================================================================================================
-def make_model(cfg) -> mono3d.Mono3DDetector:
-    return mono3d.Mono3DDetector(
-        num_classes=len(cfg.data.classes),
-        num_anchors=len(cfg.anchors.ratios) * cfg.anchors.num_scales,
-        backbone=functools.partial(BACKBONES[cfg.model.backbone], width=cfg.model.width),
-        cls_features=cfg.model.cls_features,
-        reg_features=cfg.model.reg_features or None,
-        neck=cfg.model.neck,
-        dropout=cfg.model.dropout,
-        stride=cfg.anchors.stride,
-    )
-
-
-@dataclasses.dataclass(frozen=True)
-class Head:
-    """Static per-run arrays of the head: anchors and their prior table."""
-
-    anchors: jax.Array  # (N, 4)
-    priors: jax.Array  # (N, C, 6, 2)
-
-
-def anchor_masks(cfg, head: Head, P2: jax.Array) -> jax.Array:
-    """Ground filter per image ``(B, N)`` (all True when disabled)."""
-    if not cfg.anchors.filter:
-        return jnp.ones((P2.shape[0], head.anchors.shape[0]), bool)
-    return jax.vmap(
-        lambda P: anchors_lib.anchor_ground_mask(
-            head.anchors,
-            head.priors,
-            P,
-            y_range=tuple(cfg.anchors.y_range),
-            x_max=cfg.anchors.x_max,
-        )
-    )(P2)
-
-
-def make_loss_fn(cfg, model, head: Head):
-    def per_image(gt2d, gt3d, alpha, cls, mask, P2, amask):
-        return anchors_lib.build_targets(
-            head.anchors,
-            head.priors,
-            gt2d,
-            gt3d,
-            alpha,
-            cls,
-            mask,
-            P2,
-            anchor_mask=amask,
-            fg_iou=cfg.anchors.fg_iou,
-            bg_iou=cfg.anchors.bg_iou,
-            low_quality=cfg.anchors.low_quality,
-            orientation=cfg.anchors.orientation,
-        )
-
-    def loss_fn(params, batch_stats, batch, key):
-        out, updates = model.apply(
-            {"params": params, "batch_stats": batch_stats},
-            batch["image"],
-            batch["P2"],
-            train=True,
-            rngs={"dropout": key},
-            mutable=["batch_stats"],
-        )
-        amask = anchor_masks(cfg, head, batch["P2"])
-        targets = jax.vmap(per_image)(
-            batch["boxes_2d"],
-            batch["boxes_3d"],
-            batch["alpha"],
-            batch["classes"],
-            batch["object_mask"],
-            batch["P2"],
-            amask,
-        )
-        loss, terms = detection.detection_loss(
-            out["cls_logits"],
-            out["reg"],
-            out["facing_logits"],
-            targets,
-            balance_weights=(cfg.loss.balance_weight,),
-            use_facing=cfg.anchors.orientation == "sin2a_cos2a",
-            batch_mask=batch["batch_mask"],
-        )
-        return loss, (terms, updates["batch_stats"])
-
-    return loss_fn
-
-
-def make_predict_fn(cfg, model, head: Head):
-    h, w = cfg.data.input_size
-
-    @jax.jit
-    def predict(variables, image, P2):
-        out = model.apply(variables, image, P2, train=False)
-        amask = anchor_masks(cfg, head, P2)
-
-        def post(cls, reg, facing, P, m):
-            return gac_postprocess(
-                head.anchors,
-                cls,
-                reg,
-                facing,
-                head.priors,
-                P,
-                anchor_mask=m,
-                score_threshold=cfg.eval.score_threshold,
-                nms_iou=cfg.eval.nms_iou,
-                max_candidates=min(512, int(head.anchors.shape[0])),
-                max_detections=cfg.eval.max_detections,
-                orientation=cfg.anchors.orientation,
-                refine=cfg.eval.hill_climb,
-                image_size=(h, w),
-            )
-
-        dets = jax.vmap(post)(out["cls_logits"], out["reg"], out["facing_logits"], P2, amask)
-        dets["offset"] = out["aux"].get("offset", jnp.zeros(out["reg"].shape[:1]))
-        return dets
-
-    return predict
-
-
 # =================================================================================================
 # Evaluation
 # =================================================================================================
-def to_original_frame(dets: dict, *, crop_top: int, scale: float) -> dict:
-    """Map network-image 2D boxes back to the original image (3D boxes are frame-independent)."""
-    boxes = np.array(dets["boxes_2d"], np.float64)
-    # Resize used the cv2 pixel-centre convention: u_net = (u + 0.5) s - 0.5.
-    boxes = (boxes + 0.5) / scale - 0.5
-    boxes[:, [1, 3]] += crop_top
-    return {**dets, "boxes_2d": boxes}
-
-
 def evaluate(
     cfg, predict, variables, folder, val_ids, workdir: pathlib.Path, dirs, *, name: str = ""
 ) -> dict:
@@ -418,8 +243,8 @@ def evaluate(
     ``name`` puts the outputs of a second data set in ``predictions/<name>/``, ``figures/<name>/``
     and ``kitti_eval_<name>.txt``.
     """
-    dataset = make_dataset(cfg, folder, val_ids, train=False)
-    transform = make_transforms(cfg, train=False)
+    dataset = gac.make_dataset(cfg, folder, val_ids, train=False)
+    transform = gac.make_transforms(cfg, train=False)
     pred_dir = dirs["predictions"] / name / "data"
     pred_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = dirs["figures"] / name
@@ -446,7 +271,7 @@ def evaluate(
             keep = d["valid"]
             h0 = sample["image"].shape[0]
             scale = cfg.data.input_size[0] / (h0 - cfg.data.crop_top)
-            d = to_original_frame(d, crop_top=cfg.data.crop_top, scale=scale)
+            d = gac.to_original_frame(d, crop_top=cfg.data.crop_top, scale=scale)
             objects = kitti.KittiObjects.from_arrays(
                 name=np.array([names[c] for c in d["classes"][keep]], dtype=object),
                 truncated=np.full(keep.sum(), -1.0),
@@ -518,42 +343,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     dirs = common.workdir_layout(wd)
     t_start = time.perf_counter()
     folder, train_ids, val_ids = dataset_splits(cfg)
-    train_set = make_dataset(cfg, folder, train_ids, train=True)
+    train_set = gac.make_dataset(cfg, folder, train_ids, train=True)
 
-    h, w = cfg.data.input_size
-    anchors = anchors_lib.generate_anchors(
-        (h, w),
-        stride=cfg.anchors.stride,
-        base_size=cfg.anchors.base_size,
-        ratios=tuple(cfg.anchors.ratios),
-        scales=scales(cfg),
-    )
-    prior_key = hashlib.sha1(
-        json.dumps(
-            [
-                str(folder),
-                train_ids[:5],
-                len(train_ids),
-                list(cfg.data.input_size),
-                cfg.data.crop_top,
-                cfg.anchors.to_dict(),
-                list(cfg.data.classes),
-            ],
-            default=str,
-        ).encode()
-    ).hexdigest()[:12]
-    priors = compute_priors(
-        cfg,
-        make_dataset(cfg, folder, train_ids, train=False),
-        anchors,
-        wd / f"anchor_priors_{prior_key}.npz",
-    )
-    head = Head(jnp.asarray(anchors), jnp.asarray(priors.table(anchors), jnp.float32))
+    table = gac.build_anchor_table(cfg, folder, train_ids, wd)
 
     loader = loader_lib.Loader(
         train_set,
         batch_size=cfg.data.batch_size,
-        transform=make_transforms(cfg, train=True),
+        transform=gac.make_transforms(cfg, train=True),
         seed=cfg.seed,
         shuffle=True,
         drop_last=True,
@@ -564,9 +361,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     steps_per_epoch = len(loader)
     num_steps = cfg.train.num_steps or cfg.train.epochs * steps_per_epoch
 
-    model = make_model(cfg)
+    model = gac.make_model(cfg)
     key = jax.random.key(cfg.seed)
-    sample = device_batch(loader.get_batch(0, 0))
+    sample = gac.device_batch(loader.get_batch(0, 0))
     variables = model.init(
         {"params": jax.random.fold_in(key, 1), "dropout": key},
         sample["image"],
@@ -578,7 +375,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     tx, schedule = optimizers.make_optimizer(cfg.optim, steps_per_epoch=steps_per_epoch)
     state = state_lib.create_train_state(variables, tx)
     step_fn = jax.jit(
-        loop.make_train_step(make_loss_fn(cfg, model, head), tx, lr_schedule=schedule),
+        loop.make_train_step(gac.make_loss_fn(cfg, model, table), tx, lr_schedule=schedule),
         donate_argnums=(0,),
     )
     state = common.fit_on_loader(
@@ -586,7 +383,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         state,
         step_fn,
         loader,
-        convert=device_batch,
+        convert=gac.device_batch,
         num_steps=num_steps,
         key=jax.random.fold_in(key, 2),
         workdir=wd,
@@ -595,7 +392,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     train_s = time.perf_counter() - t_start
 
     variables = {"params": state.params, "batch_stats": state.batch_stats}
-    predict = make_predict_fn(cfg, model, head)
+    predict = gac.make_predict_fn(cfg, model, table)
     metrics = evaluate(cfg, predict, variables, folder, val_ids, wd, dirs)
     metrics = {k: float(v) for k, v in metrics.items()}
     real = pathlib.Path(cfg.eval.real_kitti_root) / "training" if cfg.eval.real_kitti_root else None

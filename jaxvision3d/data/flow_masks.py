@@ -60,7 +60,6 @@ and ``index.json``, written last: a folder without it is an interrupted run and 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import pathlib
@@ -73,6 +72,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxvision3d import io
 from jaxvision3d.errors import FileFormatError, Jaxvision3dError, ShapeError
 from jaxvision3d.geometry import epipolar as _epipolar
 
@@ -346,7 +346,7 @@ def _dataset_identity(dataset: Any, first: Mapping) -> dict:
     identity["paths"] = [[str(paths[f])] + [str(paths[f + o]) for o in offsets] for f in frames]
     T = getattr(dataset, "T_world_cam", None)
     if isinstance(T, np.ndarray):
-        identity["poses"] = hashlib.sha256(np.ascontiguousarray(T, np.float64)).hexdigest()
+        identity["poses"] = io.array_digest(np.asarray(T, np.float64))
     return identity
 
 
@@ -361,22 +361,11 @@ def cache_key(identity: Any, *, method: str, threshold: float, normalized: bool,
         "K": [round(float(x), 6) for x in np.asarray(K, np.float64).reshape(-1)],
         "version": FORMAT_VERSION,
     }
-    text = json.dumps(payload, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return io.cache_key(payload, length=16)
 
 
 def _frame_file(frame: int) -> str:
     return f"{int(frame):06d}.npz"
-
-
-def _atomic_write(path: pathlib.Path, write) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 class MotionMaskCache:
@@ -554,7 +543,7 @@ def precompute_motion_masks(
             packed[name] = pack_mask(mask)
         frame = _frame_id(sample, i)
         frames.append(frame)
-        _atomic_write(
+        io.atomic_write(
             folder / _frame_file(frame),
             lambda p, packed=packed: _savez(p, packed),
         )
@@ -570,7 +559,7 @@ def precompute_motion_masks(
         "frames": frames,
         "flow_params": FARNEBACK_PARAMS if method == "farneback" else {"preset": "medium"},
     }
-    _atomic_write(folder / _INDEX, lambda p: p.write_text(json.dumps(index, indent=1)))
+    io.atomic_write(folder / _INDEX, lambda p: p.write_text(json.dumps(index, indent=1)))
     return MotionMaskCache(folder)
 
 

@@ -53,6 +53,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from jaxvision3d import io
 from jaxvision3d.data import kitti_raw
 from jaxvision3d.data.kitti_raw import RawCameraCalib, read_timestamps
 from jaxvision3d.data.sequence import PosedSequence, check_frame_offsets, read_image
@@ -324,12 +325,8 @@ def read_cam0_to_world(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
 # =================================================================================================
 # Depth maps and masks
 # =================================================================================================
-def read_depth_png(path: PathLike, *, scale: float = 256.0) -> np.ndarray:
-    """Reads a 16-bit depth PNG (KITTI / KITTI-360 convention ``value = depth * 256``).
-
-    Args:
-      path: the PNG.
-      scale: counts per metre.
+def read_depth_png(path: PathLike, scale: float = 256.0) -> np.ndarray:
+    """Reads a KITTI-360 depth map: a uint16 PNG of ``value / scale`` metres.
 
     Returns:
       ``(H, W)`` float32 metres, 0 where there is no measurement. For the KITTI-360 fisheyes the
@@ -338,40 +335,16 @@ def read_depth_png(path: PathLike, *, scale: float = 256.0) -> np.ndarray:
     Raises:
       FileFormatError: missing or undecodable file, or not a single-channel uint16 image.
     """
-    import cv2
-
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileFormatError("depth map not found", path=str(path))
-    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if depth is None:
-        raise FileFormatError("cannot decode depth map", path=str(path))
-    if depth.dtype != np.uint16 or depth.ndim != 2:
-        raise FileFormatError(
-            f"expected a single-channel uint16 PNG, got {depth.dtype} with shape {depth.shape}",
-            path=str(path),
-        )
-    return depth.astype(np.float32) / np.float32(scale)
+    return io.read_depth_png(path, scale=scale)
 
 
 def write_depth_png(path: PathLike, depth: np.ndarray, *, scale: float = 256.0) -> None:
     """Writes ``(H, W)`` metres as a uint16 PNG of ``round(depth * scale)`` (0 = invalid).
 
     Raises:
-      ValueError: negative or non-finite depth, or depth beyond ``65535 / scale`` metres.
+      FileFormatError: negative or non-finite depth, or depth beyond ``65535 / scale`` metres.
     """
-    import cv2
-
-    depth = np.asarray(depth, dtype=np.float64)
-    if depth.ndim != 2 or not np.all(np.isfinite(depth)) or np.any(depth < 0):
-        raise ValueError("depth must be a finite, non-negative (H, W) array")
-    counts = np.round(depth * scale)
-    if counts.max(initial=0) > 65535:
-        raise ValueError(f"depth beyond {65535 / scale:.1f} m does not fit in uint16")
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), counts.astype(np.uint16)):
-        raise FileFormatError("cannot write depth map", path=str(path))
+    io.write_depth_png(path, depth, scale=scale)
 
 
 def read_mask(path: PathLike, *, image_size: tuple[int, int] | None = None) -> np.ndarray:

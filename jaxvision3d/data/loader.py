@@ -37,12 +37,12 @@ import pathlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, Literal, Protocol, runtime_checkable
 
-import cv2
 import numpy as np
 
 from jaxvision3d.data import kitti
 from jaxvision3d.data import transforms as T
 from jaxvision3d.errors import FileFormatError, Jaxvision3dError, ShapeError
+from jaxvision3d.io import read_image
 
 __all__ = [
     "Dataset",
@@ -484,21 +484,6 @@ class Loader:
 
 
 # ============================================================================== KITTI set
-
-
-def read_image(path: PathLike) -> np.ndarray:
-    """Reads an image as ``(H, W, 3)`` uint8 RGB.
-
-    Raises:
-      FileFormatError: the file is missing or not a decodable image.
-    """
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileFormatError("image not found", path=str(path))
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise FileFormatError("cannot decode image", path=str(path))
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 class KittiObjectDataset:

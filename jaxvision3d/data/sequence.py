@@ -24,6 +24,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from jaxvision3d import io
 from jaxvision3d.errors import FileFormatError
 
 __all__ = [
@@ -113,24 +114,9 @@ def static_frames(
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Reads a PNG/JPEG: ``(H, W, 3)`` uint8 RGB, or ``(H, W, 1)`` uint8 for grey images.
 
-    Raises:
-      FileFormatError: missing or undecodable file, or not 8-bit.
+    `jaxvision3d.io.read_image` with ``channels=None``.
     """
-    import cv2
-
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileFormatError("image not found", path=str(path))
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise FileFormatError("cannot decode image", path=str(path))
-    if image.dtype != np.uint8:
-        raise FileFormatError(f"expected an 8-bit image, got {image.dtype}", path=str(path))
-    if image.ndim == 2:
-        return image[..., None]
-    if image.shape[-1] == 4:
-        image = image[..., :3]
-    return np.ascontiguousarray(image[..., ::-1])
+    return io.read_image(path, channels=None)
 
 
 class PosedSequence:

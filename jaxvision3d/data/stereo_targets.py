@@ -21,17 +21,15 @@ over ~70-75 %.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import os
 import pathlib
-import tempfile
 from collections.abc import Mapping
 from typing import Any, Literal
 
 import cv2
 import numpy as np
 
+from jaxvision3d import io
 from jaxvision3d.errors import FileFormatError, Jaxvision3dError, ShapeError
 
 __all__ = [
@@ -205,26 +203,7 @@ def write_disparity_png(path: PathLike, disparity: np.ndarray) -> None:
             f"disparity to {path} must be finite and in [0, 4096) px, "
             f"got range [{d.min(initial=0)}, {d.max(initial=0)}]"
         )
-    _atomic_write(pathlib.Path(path), lambda p: _imwrite(p, np.rint(d * 16).astype(np.uint16)))
-
-
-def _imwrite(p: pathlib.Path, arr: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", arr)
-    if not ok:
-        raise FileFormatError("PNG encoding failed", path=str(p))
-    p.write_bytes(buf.tobytes())
-
-
-def _atomic_write(path: pathlib.Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(pathlib.Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+    io.atomic_write_bytes(path, io.encode_png(np.rint(d * 16).astype(np.uint16)))
 
 
 def read_disparity_png(path: PathLike) -> np.ndarray:
@@ -233,17 +212,7 @@ def read_disparity_png(path: PathLike) -> np.ndarray:
     Raises:
       FileFormatError: missing, undecodable, or not a single-channel uint16 PNG.
     """
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileFormatError("disparity file not found", path=str(path))
-    arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if arr is None:
-        raise FileFormatError("cannot decode PNG", path=str(path))
-    if arr.dtype != np.uint16 or arr.ndim != 2:
-        raise FileFormatError(
-            f"expected a single-channel uint16 PNG, got {arr.dtype} {arr.shape}", path=str(path)
-        )
-    return arr.astype(np.float32) / 16.0
+    return io.read_png16(path, scale=16.0, what="disparity PNG")
 
 
 def read_gt_disparity(path: PathLike, *, png_scale: float | None = None) -> tuple:
@@ -379,12 +348,9 @@ class DisparityCache:
 
     def path(self, key: str, shape: tuple[int, ...]) -> pathlib.Path:
         """The cache file of ``key`` for inputs of ``shape``."""
-        blob = json.dumps(
-            {"key": str(key), "shape": list(shape[:2]), **self.params()},
-            sort_keys=True,
-            default=str,
+        digest = io.cache_key(
+            {"key": str(key), "shape": list(shape[:2]), **self.params()}, length=24
         )
-        digest = hashlib.sha1(blob.encode()).hexdigest()[:24]
         return pathlib.Path(self.root) / f"{digest}.{self.fmt}"
 
     def compute(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -423,7 +389,7 @@ class DisparityCache:
         if self.fmt == "png":
             write_disparity_png(path, disp)
         else:
-            _atomic_write(path, lambda p: _savez(p, disp))
+            io.atomic_write(path, lambda p: _savez(p, disp))
         return disp
 
     def _read(self, path: pathlib.Path) -> np.ndarray:

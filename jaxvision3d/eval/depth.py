@@ -68,6 +68,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
+from jaxvision3d import io
 from jaxvision3d.errors import FileFormatError, Jaxvision3dError, ShapeError
 
 __all__ = [
@@ -207,19 +208,7 @@ def read_depth_png(path: str | pathlib.Path) -> np.ndarray:
     Raises:
       FileFormatError: the file is missing, unreadable, not single-channel or not 16-bit.
     """
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileFormatError("depth PNG not found", path=str(path))
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise FileFormatError("not a readable image", path=str(path))
-    if img.ndim != 2:
-        raise FileFormatError(
-            f"depth PNG must have 1 channel, got shape {img.shape}", path=str(path)
-        )
-    if img.dtype != np.uint16:
-        raise FileFormatError(f"depth PNG must be 16-bit, got {img.dtype}", path=str(path))
-    return img.astype(np.float32) / np.float32(KITTI_DEPTH_SCALE)
+    return io.read_depth_png(path, scale=KITTI_DEPTH_SCALE)
 
 
 def write_depth_png(path: str | pathlib.Path, depth) -> None:
@@ -240,12 +229,7 @@ def write_depth_png(path: str | pathlib.Path, depth) -> None:
       FileFormatError: OpenCV could not write the file.
     """
     d = _check_depth_map(depth, "output", str(path))
-    scaled = np.floor(d * KITTI_DEPTH_SCALE)
-    out = np.where(d > 0, np.clip(scaled, 1.0, 65535.0), 0.0).astype(np.uint16)
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), out):
-        raise FileFormatError("OpenCV could not write the PNG", path=str(path))
+    io.write_depth_png(path, d, scale=KITTI_DEPTH_SCALE, rounding="devkit")
 
 
 # ----------------------------------------------------------------------------------------------

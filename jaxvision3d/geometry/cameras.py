@@ -48,6 +48,7 @@ Array = jax.Array
 DepthType = Literal["z", "radial"]
 
 __all__ = [
+    "camera_from_dict",
     "Pinhole",
     "KannalaBrandt",
     "MeiUnified",
@@ -204,6 +205,82 @@ class _CameraBase:
         """The camera of the image cropped by ``top`` rows and ``left`` columns (pixels)."""
         return self.replace(cx=self.cx - left, cy=self.cy - top)
 
+    # --- casting and (de)serialisation ----------------------------------------------------
+    def astype(self, dtype) -> _CameraBase:
+        """The same camera with every parameter cast to ``dtype`` (float32 / float64)."""
+        if not jnp.issubdtype(jnp.dtype(dtype), jnp.floating):
+            raise CameraParameterError(f"camera parameters must be floating, got dtype {dtype}")
+        leaves = [jnp.asarray(getattr(self, f)).astype(dtype) for f in self._fields]
+        return self._tree_unflatten(None, leaves)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"model": <class name>, <parameter>: float or nested list, ...}``; JSON-able.
+
+        Raises:
+          CameraParameterError: the parameters are traced (inside ``jit``) and have no values.
+        """
+        values = self._values()
+        if values is None:
+            raise CameraParameterError(f"{type(self).__name__}.to_dict needs concrete parameters")
+        return {"model": type(self).__name__, **{k: v.tolist() for k, v in values.items()}}
+
+    @classmethod
+    def from_dict(cls_, d: dict[str, Any]) -> Camera:
+        """The camera of a `to_dict` result (validated like a new camera).
+
+        Raises:
+          CameraParameterError: an unknown model, a missing or unknown parameter, or a value
+            out of the model's range.
+        """
+        if not isinstance(d, dict) or "model" not in d:
+            raise CameraParameterError(f"a camera dict needs a 'model' key, got {d!r:.80}")
+        cls = _MODELS.get(d["model"])
+        if cls_ is not _CameraBase and cls is not None and cls is not cls_:
+            raise CameraParameterError(f"{cls_.__name__}.from_dict got a {d['model']} camera")
+        if cls is None:
+            raise CameraParameterError(
+                f"unknown camera model {d['model']!r}: one of {sorted(_MODELS)}"
+            )
+        params = {k: v for k, v in d.items() if k != "model"}
+        required = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING}
+        missing = required - set(params)
+        unknown = set(params) - set(cls._fields)
+        if missing or unknown:
+            raise CameraParameterError(
+                f"{d['model']}: missing parameters {sorted(missing)}, unknown {sorted(unknown)}"
+            )
+        try:
+            return cls(**{k: np.asarray(v, np.float64) for k, v in params.items()})
+        except (TypeError, ValueError) as e:
+            if isinstance(e, CameraParameterError):
+                raise
+            raise CameraParameterError(f"{d['model']}: bad parameter values ({e})") from None
+
+    def save_json(self, path) -> pathlib.Path:
+        """Writes `to_dict` as JSON to ``path`` (atomically)."""
+        import json
+
+        from jaxvision3d.io import atomic_write_text
+
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load_json(cls, path) -> Camera:
+        """The camera saved by `save_json`.
+
+        Raises:
+          CalibrationError: a missing file or invalid JSON (naming the file); parameter errors
+            as `from_dict`.
+        """
+        import json
+
+        path = pathlib.Path(path)
+        try:
+            d = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise CalibrationError(f"cannot read camera JSON: {e}", path=str(path)) from None
+        return cls.from_dict(d)
+
     def _normalized_from_pixels(self, pixels: Array) -> tuple[Array, Array]:
         y = (pixels[..., 1] - self.cy) / self.fy
         skew = getattr(self, "skew", 0.0)
@@ -239,10 +316,14 @@ class _CameraBase:
         return rays * scale[..., None], valid & ok
 
 
+_MODELS: dict[str, type] = {}
+
+
 def _register(cls):
     cls = dataclasses.dataclass(frozen=True)(cls)
     cls._fields = tuple(f.name for f in dataclasses.fields(cls))
     jax.tree_util.register_pytree_node(cls, cls._tree_flatten, cls._tree_unflatten)
+    _MODELS[cls.__name__] = cls
     return cls
 
 
@@ -515,8 +596,13 @@ class MeiUnified(_CameraBase):
         xd, yd = _radtan(s[..., 0] / denom, s[..., 1] / denom, *self._dist())
         return self._pixels_from_normalized(xd, yd), valid
 
-    def undistort(self, xd: Array, yd: Array) -> tuple[Array, Array]:
-        """Invert the radial-tangential distortion (Newton, implicit gradients)."""
+    def undistort(self, xd: Array, yd: Array) -> tuple[Array, Array, Array]:
+        """Invert the radial-tangential distortion (Newton, implicit gradients).
+
+        Returns:
+          ``(x, y, converged)``: the undistorted normalised coordinates and a bool mask of the
+          points whose residual fell below ``1e-7`` (relative).
+        """
         dist = self._dist()
         target = jnp.stack([xd, yd], -1)
 
@@ -699,3 +785,8 @@ def in_image(pixels: Array, height: int, width: int) -> Array:
     """Whether pixel coordinates ``(..., 2)`` fall inside an image (centres at integers)."""
     u, v = pixels[..., 0], pixels[..., 1]
     return (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+
+
+def camera_from_dict(d: dict[str, Any]) -> Camera:
+    """The camera of a ``Camera.to_dict()`` result (any model): ``Camera.from_dict``."""
+    return _CameraBase.from_dict(d)

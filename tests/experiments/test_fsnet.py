@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from experiments import fsnet
+from jaxvision3d import fsnet as fsnet_lib
 from jaxvision3d.data import loader as loader_lib
 from jaxvision3d.data import transforms as T
+from jaxvision3d.depth import photometric
 from jaxvision3d.errors import Jaxvision3dError
-from jaxvision3d.losses import photometric
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def _with_gt(config, dataset, i):
     s, j = dataset.index[i]
     seq = dataset.sequences[s]
     frame = int(seq.frames[j])
-    gt = fsnet.read_depth_map(seq.sequence_dir / "depth_2" / f"{frame:06d}.png", 256.0)
+    gt = fsnet_lib.read_depth_map(seq.sequence_dir / "depth_2" / f"{frame:06d}.png", 256.0)
     sample["depth"] = np.where(gt > 0, gt, 300.0)  # the sky is far away
     return sample
 
@@ -40,13 +41,13 @@ def test_ground_truth_depth_minimises_the_photometric_loss(smoke_config, mirror)
     dataset = fsnet.train_dataset(config)
     steps = [T.ConvertToFloat()]
     if mirror:
-        steps.append(fsnet.RandomSequenceMirror(prob=1.0))
+        steps.append(fsnet_lib.RandomSequenceMirror(prob=1.0))
     steps += [T.KeepOriginal(), T.Normalize()]
     transform = T.Compose(steps)
     samples = [transform(_with_gt(config, dataset, i), np.random.default_rng(i)) for i in (0, 1)]
     batch = loader_lib.collate(samples, max_objects=0)
-    dev = fsnet.device_batch(batch)
-    cam = fsnet.batch_camera("pinhole", dev["K"], dev["dist"])
+    dev = fsnet_lib.device_batch(batch)
+    cam = fsnet_lib.batch_camera("pinhole", dev["K"], dev["dist"])
 
     def loss(scale):
         depth = jnp.asarray(batch["depth"], jnp.float32) * scale
@@ -72,10 +73,10 @@ def test_mirror_flips_the_mei_tangential_term():
         "K": np.array([[5.0, 0, 2.5], [0, 5.0, 1.5], [0, 0, 1]]),
         "dist": np.array([1.5, 0.1, 0.2, 0.01, 0.02], np.float32),
     }
-    out = fsnet.RandomSequenceMirror(prob=1.0, model="mei")(sample, np.random.default_rng(0))
+    out = fsnet_lib.RandomSequenceMirror(prob=1.0, model="mei")(sample, np.random.default_rng(0))
     np.testing.assert_allclose(out["dist"], [1.5, 0.1, 0.2, 0.01, -0.02])
     assert out["K"][0, 2] == pytest.approx(6 - 1 - 2.5)
-    same = fsnet.RandomSequenceMirror(prob=0.0, model="mei")(sample, np.random.default_rng(0))
+    same = fsnet_lib.RandomSequenceMirror(prob=0.0, model="mei")(sample, np.random.default_rng(0))
     np.testing.assert_array_equal(same["dist"], sample["dist"])
 
 
@@ -148,7 +149,7 @@ def test_motion_masks_are_cached_and_excluded_from_the_loss(smoke_config):
     assert moving.dtype == np.uint8 and moving.shape == sample["image"].shape[:2]
     sample["valid_mask"][:4] = 0  # e.g. an ego-vehicle mask
     transform = T.Compose([T.ConvertToFloat(), T.KeepOriginal(), T.Normalize()])
-    dev = fsnet.device_batch(loader_lib.collate([transform(sample)], max_objects=0))
+    dev = fsnet_lib.device_batch(loader_lib.collate([transform(sample)], max_objects=0))
     expected = (sample["valid_mask"] > 0) & (moving == 0)
     np.testing.assert_array_equal(dev["mask"][0], expected.astype(np.float32))
     # A second dataset reads the same masks from the cache.
@@ -180,9 +181,9 @@ def test_depth_maps_are_checked(tmp_path):
     from jaxvision3d.errors import FileFormatError
 
     with pytest.raises(FileFormatError, match="not found"):
-        fsnet.read_depth_map(tmp_path / "missing.png", 256.0)
+        fsnet_lib.read_depth_map(tmp_path / "missing.png", 256.0)
     cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((4, 5, 3), np.uint8))
     with pytest.raises(FileFormatError, match="uint16"):
-        fsnet.read_depth_map(tmp_path / "rgb.png", 256.0)
+        fsnet_lib.read_depth_map(tmp_path / "rgb.png", 256.0)
     cv2.imwrite(str(tmp_path / "d.png"), np.full((4, 5), 512, np.uint16))
-    np.testing.assert_array_equal(fsnet.read_depth_map(tmp_path / "d.png", 256.0), 2.0)
+    np.testing.assert_array_equal(fsnet_lib.read_depth_map(tmp_path / "d.png", 256.0), 2.0)

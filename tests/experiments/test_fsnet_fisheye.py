@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from experiments import fsnet, fsnet_fisheye
+from jaxvision3d import fsnet as fsnet_lib
 from jaxvision3d.data import loader as loader_lib
 from jaxvision3d.data import transforms as T
-from jaxvision3d.losses import photometric
+from jaxvision3d.depth import photometric
 
 
 @pytest.fixture(scope="module")
@@ -43,13 +44,13 @@ def test_true_radial_distance_minimises_the_fisheye_photometric_loss(smoke_confi
         seq_i, j = dataset.index[i]
         seq = dataset.sequences[seq_i]
         frame = int(seq.frames[j])
-        dist = fsnet.read_depth_map(seq.sequence_dir / "distance_2" / f"{frame:06d}.png", 256.0)
+        dist = fsnet_lib.read_depth_map(seq.sequence_dir / "distance_2" / f"{frame:06d}.png", 256.0)
         s["depth"] = np.where(dist > 0, dist, 300.0)
         s["valid_mask"] = (s["valid_mask"] > 0) & (dist > 0)
         samples.append(T.Compose([T.ConvertToFloat(), T.KeepOriginal(), T.Normalize()])(s))
     batch = loader_lib.collate(samples, max_objects=0)
-    dev = fsnet.device_batch(batch)
-    cam = fsnet.batch_camera(model, dev["K"], dev["dist"])
+    dev = fsnet_lib.device_batch(batch)
+    cam = fsnet_lib.batch_camera(model, dev["K"], dev["dist"])
 
     def loss(scale):
         value, _ = photometric.photometric_loss(

@@ -72,7 +72,8 @@ from jaxvision3d.data.synthetic import scene as sc
 from jaxvision3d.data.synthetic.labels import object_labels
 from jaxvision3d.data.synthetic.render import View, render_view
 from jaxvision3d.data.synthetic.rig import CameraRig, camera_preset
-from jaxvision3d.errors import CameraParameterError, FileFormatError, Jaxvision3dError
+from jaxvision3d.errors import CameraParameterError, Jaxvision3dError
+from jaxvision3d.io import read_depth_png
 
 __all__ = [
     "TR_IMU_TO_VELO",
@@ -145,23 +146,6 @@ def depth_to_png16(depth: np.ndarray) -> np.ndarray:
 def write_depth_png(path: PathLike, depth: np.ndarray) -> None:
     """Writes a depth map (metres) as a KITTI-style uint16 PNG (``png / 256`` = metres)."""
     _write_png(pathlib.Path(path), depth_to_png16(depth))
-
-
-def read_depth_png(path: PathLike) -> np.ndarray:
-    """Reads a uint16 depth PNG: ``(H, W)`` float32 metres, 0 where there is no depth.
-
-    Raises:
-      FileFormatError: missing file, or not a single-channel 16-bit PNG.
-    """
-    path = pathlib.Path(path)
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise FileFormatError("cannot read depth PNG", path=str(path))
-    if image.dtype != np.uint16 or image.ndim != 2:
-        raise FileFormatError(
-            f"expected a single-channel uint16 PNG, got {image.dtype} {image.shape}", path=str(path)
-        )
-    return image.astype(np.float32) / 256.0
 
 
 def kitti360_yaml_text(rig: CameraRig, camera: int = 2) -> str:

@@ -1,7 +1,7 @@
 """FSNet test-time post-optimisation: fuse sparse visual-odometry depth into a predicted depth map.
 
 Thesis chapter 5; reference FSNet ``networks/utils/postopt_utils.py`` and its evaluation hook.
-The image is cut into superpixels (:func:`jaxvision3d.postprocess.slic3d.slic3d`, 10 x 18 seeds,
+The image is cut into superpixels (:func:`jaxvision3d.depth.slic3d.slic3d`, 10 x 18 seeds,
 3 iterations), and every segment ``i`` gets one log-depth offset. With
 
 * ``b_i`` = mean log predicted depth over the segment's pixels,
@@ -54,8 +54,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxvision3d.depth.slic3d import SlicResult, slic2d, slic3d
 from jaxvision3d.errors import ShapeError
-from jaxvision3d.postprocess.slic3d import SlicResult, slic2d, slic3d
 
 __all__ = [
     "LAMBDA0",
@@ -114,7 +114,7 @@ class PostOptResult(NamedTuple):
       offsets: ``(K,)`` log-depth offsets ``s - b`` added to each segment.
       s: ``(K,)`` optimised segment log depths.
       stats: :class:`SegmentStats`.
-      slic: :class:`~jaxvision3d.postprocess.slic3d.SlicResult` of the segmentation used.
+      slic: :class:`~jaxvision3d.depth.slic3d.SlicResult` of the segmentation used.
     """
 
     depth: jax.Array
@@ -364,7 +364,7 @@ def post_optimize(
       lambda1: VO weight.
       lambda2: prior weight.
       n_rows, n_cols, num_iters, w_lab, w_depth, w_img: SLIC settings
-        (:func:`~jaxvision3d.postprocess.slic3d.slic3d`).
+        (:func:`~jaxvision3d.depth.slic3d.slic3d`).
       use_depth: ``False`` segments with 2D SLIC (the ablation).
       max_points, vo_min, vo_max: VO point selection (:func:`segment_stats`).
       sigma: length scale of the segment coupling [px].

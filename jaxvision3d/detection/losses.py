@@ -2,7 +2,7 @@
 
 Reference: visualDet3D ``networks/heads/losses.py`` and ``detection_3d_head.py`` (``loss``).
 Inputs are the dense per-anchor head outputs of a batch and the targets of
-`jaxvision3d.anchors.build_targets` vmapped over the batch; everything is static-shaped and
+`jaxvision3d.detection.build_targets` vmapped over the batch; everything is static-shaped and
 jit-able (no per-image Python loops, no boolean indexing).
 
 * Classification: sigmoid focal loss **without** the RetinaNet ``alpha``: ``-w t (1 - p)^gamma
@@ -27,7 +27,7 @@ from collections.abc import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 
-from jaxvision3d.anchors import TARGET_NAMES
+from jaxvision3d.detection.coding import TARGET_NAMES
 from jaxvision3d.errors import ShapeError
 
 __all__ = [
@@ -149,9 +149,9 @@ def detection_loss(
 
     Args:
       cls_logits: ``(B, A, C)`` class logits.
-      reg_preds: ``(B, A, 12)`` regression outputs (`jaxvision3d.anchors` target layout).
+      reg_preds: ``(B, A, 12)`` regression outputs (`jaxvision3d.detection` target layout).
       facing_logits: ``(B, A)`` facing logits, or None with ``use_facing=False``.
-      targets: the batched `jaxvision3d.anchors.build_targets` dict: ``cls_targets`` ``(B, A,
+      targets: the batched `jaxvision3d.detection.build_targets` dict: ``cls_targets`` ``(B, A,
         C)``, ``reg_targets`` ``(B, A, 12)``, ``facing_targets`` ``(B, A)``, ``positive`` ``(B,
         A)`` and ``num_gt`` ``(B,)``.
       gamma: focal exponent.

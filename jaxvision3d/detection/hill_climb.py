@@ -1,4 +1,4 @@
-"""Hill-climbing post-optimisation of 3D boxes against their 2D boxes, and the GAC inference tail.
+"""Hill-climbing post-optimisation of 3D boxes against their 2D boxes (GAC, YOLOStereo3D).
 
 Thesis chapter 2 (GAC); reference visualDet3D ``networks/lib/fast_utils/hill_climbing.py`` (numba,
 one box at a time). The yaw ``ry`` of each predicted 3D box is adjusted so that the rectangle
@@ -27,13 +27,12 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 
-from jaxvision3d import anchors as anchors_lib
+from jaxvision3d.detection import coding
 from jaxvision3d.errors import Jaxvision3dError, ShapeError
 from jaxvision3d.geometry import boxes3d
 from jaxvision3d.geometry.iou import iou_2d_pairs
-from jaxvision3d.postprocess.nms import nms, select_topk
 
-__all__ = ["gac_postprocess", "hill_climb", "projected_rectangle"]
+__all__ = ["hill_climb", "projected_rectangle"]
 
 
 def projected_rectangle(P2, boxes_3d, *, image_size: Sequence[float] | None = None) -> jax.Array:
@@ -141,7 +140,7 @@ def hill_climb(
 
     Only boxes with ``mask`` and ``z > min_depth`` are changed (the reference refines class 0
     with ``z > 3`` m). With non-trivial grids each variant moves the box along the ray of its
-    projected centre (depth ``z x ratio``, `jaxvision3d.anchors.backproject_center`) and offsets
+    projected centre (depth ``z x ratio``, `jaxvision3d.detection.backproject_center`) and offsets
     ``w, h, l``, keeping the bottom at ``centre + h / 2``; the variant with the highest final IoU
     wins (first in ``z``-major, then ``w``, ``h``, ``l`` order on ties, as the reference loops).
     jit-compiled.
@@ -192,7 +191,7 @@ def hill_climb(
     centre = boxes3d.box_center(boxes_3d)  # (N, 3)
     uv, _ = boxes3d.project_points(P2, centre)
     z = boxes_3d[None, :, 2] * g[:, 0:1]  # (V, N)
-    xyz = anchors_lib.backproject_center(P2, jnp.broadcast_to(uv, z.shape + (2,)), z)
+    xyz = coding.backproject_center(P2, jnp.broadcast_to(uv, z.shape + (2,)), z)
     h = boxes_3d[None, :, 3] + g[:, 2:3]
     w = boxes_3d[None, :, 4] + g[:, 1:2]
     l = boxes_3d[None, :, 5] + g[:, 3:4]
@@ -213,176 +212,3 @@ def hill_climb(
     rect = projected_rectangle(P2, out, image_size=image_size)
     out_iou = jnp.where(active, best_iou, iou_2d_pairs(boxes_2d, rect))
     return out, out_iou
-
-
-@functools.partial(
-    jax.jit,
-    static_argnames=(
-        "score_threshold",
-        "nms_iou",
-        "max_candidates",
-        "max_detections",
-        "class_agnostic",
-        "orientation",
-        "refine",
-        "refine_classes",
-        "image_size",
-        "clip_boxes",
-        "min_depth",
-        "step",
-        "min_step",
-        "max_iter",
-    ),
-)
-def gac_postprocess(
-    anchors,
-    cls_logits,
-    reg_preds,
-    facing_logits,
-    priors,
-    P2,
-    *,
-    anchor_mask=None,
-    score_threshold: float = 0.75,
-    nms_iou: float = 0.5,
-    max_candidates: int | None = None,
-    max_detections: int = 100,
-    class_agnostic: bool = True,
-    orientation: str = "sin2a_cos2a",
-    refine: bool = True,
-    refine_classes: tuple[int, ...] = (0,),
-    image_size: tuple[int, int] | None = (288, 1280),
-    clip_boxes: bool = True,
-    min_depth: float = 3.0,
-    step: float = 0.4,
-    min_step: float = 0.01,
-    max_iter: int = 64,
-) -> dict[str, jax.Array]:
-    """GAC inference tail for one image: score filter, decode, NMS, 3D lifting, hill climbing.
-
-    As the reference's ``get_bboxes``: the score of an anchor is its highest class probability
-    (sigmoid), kept when ``> score_threshold`` and inside ``anchor_mask``; anchors with a disabled
-    prior bin are dropped; 2D boxes are clipped to the image (``x1, y1 >= 0``, ``x2 <= W``, ``y2 <=
-    H``) before class-agnostic NMS; the kept boxes are lifted to KITTI boxes (`lift_to_3d`) and
-    those of ``refine_classes`` with ``z > min_depth`` refined by `hill_climb`; ``alpha`` is then
-    recomputed from the refined ``ry`` with the projected-centre formula. ``max_candidates``
-    statically bounds the NMS input to the top-scoring anchors (None: all ``N`` anchors, fine
-    when ``N`` is already a few hundred). jit-compiled.
-
-    Args:
-      anchors: ``(N, 4)`` anchors, pixels.
-      cls_logits: ``(N, C)`` class logits.
-      reg_preds: ``(N, 12)`` regression outputs.
-      facing_logits: ``(N,)`` facing logits (ignored for ``orientation="sin_cos"``; may be None).
-      priors: ``(N, C, 6, 2)`` prior table.
-      P2: ``(3, 4)`` projection matrix of the network input image.
-      anchor_mask: optional ``(N,)`` bool ground filter.
-      score_threshold: minimum (exclusive) class probability.
-      nms_iou: NMS IoU threshold.
-      max_candidates: optional static top-k before decoding / NMS.
-      max_detections: ``K`` output slots.
-      class_agnostic: class-agnostic NMS (reference).
-      orientation: ``"sin2a_cos2a"`` or ``"sin_cos"``.
-      refine: run hill climbing.
-      refine_classes: classes refined (reference: class 0 only).
-      image_size: ``(H, W)`` for clipping 2D boxes and projected rectangles.
-      clip_boxes: clip the decoded 2D boxes to ``image_size``.
-      min_depth: hill climbing only for ``z >`` this, metres.
-      step: hill-climbing initial step, radians.
-      min_step: hill-climbing final step, radians.
-      max_iter: hill-climbing iteration bound.
-
-    Returns:
-      dict of ``K``-slot arrays, zero where ``valid`` is False: ``valid`` ``(K,)`` bool,
-      ``scores`` ``(K,)``, ``classes`` ``(K,)`` int32, ``boxes_2d`` ``(K, 4)``, ``boxes_3d``
-      ``(K, 7)`` KITTI ``[x, y, z, h, w, l, ry]``, ``alpha`` ``(K,)``, ``center_2d`` ``(K, 2)``
-      and ``anchor_index`` ``(K,)`` int32 (-1 in unused slots).
-    """
-    anchors = jnp.asarray(anchors)
-    logits = jnp.asarray(cls_logits)
-    n = anchors.shape[0]
-    if logits.ndim != 2 or logits.shape[0] != n:
-        raise ShapeError(f"cls_logits must be ({n}, C), got {tuple(logits.shape)}")
-    probs = jax.nn.sigmoid(logits)
-    score = jnp.max(probs, axis=-1)
-    label = jnp.argmax(probs, axis=-1).astype(jnp.int32)
-    ok = score > score_threshold
-    if anchor_mask is not None:
-        ok = ok & jnp.asarray(anchor_mask, bool)
-    facing = None if facing_logits is None else jnp.asarray(facing_logits).reshape(n)
-    idx = jnp.arange(n, dtype=jnp.int32)
-    if max_candidates is not None and max_candidates < n:
-        idx, ok = select_topk(score, max_candidates, valid=ok)
-    if facing is None:
-        facing_c = None if orientation == "sin_cos" else facing
-    else:
-        facing_c = facing[idx]
-    dec = anchors_lib.decode(
-        anchors[idx],
-        jnp.asarray(reg_preds)[idx],
-        facing_c,
-        jnp.asarray(priors)[idx],
-        label[idx],
-        orientation=orientation,
-    )
-    ok = ok & dec["valid"]
-    box2d = dec["box_2d"]
-    if clip_boxes and image_size is not None:
-        height, width = image_size
-        box2d = jnp.stack(
-            [
-                jnp.maximum(box2d[:, 0], 0.0),
-                jnp.maximum(box2d[:, 1], 0.0),
-                jnp.minimum(box2d[:, 2], width),
-                jnp.minimum(box2d[:, 3], height),
-            ],
-            axis=-1,
-        )
-    keep_idx, keep = nms(
-        box2d,
-        score[idx],
-        iou_threshold=nms_iou,
-        max_output=max_detections,
-        valid=ok,
-        classes=label[idx],
-        class_agnostic=class_agnostic,
-    )
-    j = jnp.clip(keep_idx, 0)
-    cls_k = label[idx][j]
-    center = dec["center_2d"][j]
-    box3d = anchors_lib.lift_to_3d(P2, center, dec["z"][j], dec["alpha"][j], dec["dims"][j])
-    alpha = dec["alpha"][j]
-    box2d_k = box2d[j]
-    if refine:
-        want = keep & jnp.isin(cls_k, jnp.asarray(refine_classes, jnp.int32))
-        box3d, _ = hill_climb(
-            box2d_k,
-            box3d,
-            P2,
-            mask=want,
-            image_size=image_size,
-            step=step,
-            min_step=min_step,
-            max_iter=max_iter,
-            min_depth=min_depth,
-        )
-        P = jnp.asarray(P2)
-        alpha = jnp.where(
-            want,
-            boxes3d.ry_to_alpha_from_u(box3d[:, 6], center[:, 0], fx=P[0, 0], cx=P[0, 2]),
-            alpha,
-        )
-
-    def z(x):
-        return jnp.where(keep.reshape(keep.shape + (1,) * (x.ndim - 1)), x, 0)
-
-    return {
-        "valid": keep,
-        "scores": z(score[idx][j]),
-        "classes": z(cls_k),
-        "boxes_2d": z(box2d_k),
-        "boxes_3d": z(box3d),
-        "alpha": z(alpha),
-        "center_2d": z(center),
-        "anchor_index": jnp.where(keep, idx[j], -1),
-    }

@@ -1,4 +1,4 @@
-"""Tests of jaxvision3d.losses.detection against hand-written NumPy versions of the reference."""
+"""Tests of jaxvision3d.detection.losses against hand-written NumPy versions of the reference."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from jaxvision3d.losses import detection as D
+from jaxvision3d.detection import losses as D
 
 
 def _focal_np(x, t, gamma, w):

@@ -1,4 +1,4 @@
-"""Tests of jaxvision3d.postprocess.hill_climb: recovery of perturbed yaws, agreement with a plain
+"""Tests of jaxvision3d.detection.hill_climb: recovery of perturbed yaws, agreement with a plain
 Python loop implementation of the same algorithm, and the GAC inference tail end to end."""
 
 from __future__ import annotations
@@ -10,10 +10,11 @@ import jax
 import numpy as np
 import pytest
 
-from jaxvision3d import anchors as A
+from jaxvision3d import detection as A
+from jaxvision3d.detection import hill_climb as H
+from jaxvision3d.detection.hill_climb import projected_rectangle
+from jaxvision3d.gac import postprocess as gac_postprocess
 from jaxvision3d.geometry import boxes3d
-from jaxvision3d.postprocess import gac_postprocess, projected_rectangle
-from jaxvision3d.postprocess import hill_climb as H
 
 P2 = np.array(
     [[755.6, 0.0, 638.2, 46.1], [0.0, 755.6, 76.2, 0.23], [0.0, 0.0, 1.0, 0.0027]], np.float64

@@ -1,12 +1,12 @@
-"""Tests of jaxvision3d.postprocess.nms against a straightforward NumPy greedy NMS."""
+"""Tests of jaxvision3d.detection.nms against a straightforward NumPy greedy NMS."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from jaxvision3d.detection import nms as N
 from jaxvision3d.errors import Jaxvision3dError
-from jaxvision3d.postprocess import nms as N
 
 
 def _iou(a, b):

@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxvision3d.depth import distill, photometric
 from jaxvision3d.geometry import cameras
-from jaxvision3d.losses import distill, photometric
-from jaxvision3d.models import fsnet
+from jaxvision3d.models import fsnet_depth
 
 
 def _maps(seed=0, shape=(2, 4, 6)):
@@ -127,7 +127,7 @@ def test_end_to_end_gradients_through_tiny_student():
         cy=jnp.full((b,), 15.5),
     )
     T = jnp.eye(4).at[0, 3].set(-0.5)[None]
-    model = fsnet.FSNetTinyStudent(scales=(0, 2))
+    model = fsnet_depth.FSNetDepthTinyStudent(scales=(0, 2))
     variables = jax.jit(lambda x: model.init(jax.random.key(0), x, train=False))(target)
     teacher = {"0": jnp.full((b, h, w), 5.0), "2": jnp.full((b, h // 4, w // 4), 5.0)}
 

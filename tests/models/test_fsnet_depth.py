@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from jaxvision3d.errors import ShapeError
-from jaxvision3d.models import fsnet
+from jaxvision3d.models import fsnet_depth
 
 B, H, W = 2, 32, 64
 
@@ -26,7 +26,7 @@ def _init_apply(model, x, fx=None):
 
 
 def test_depth_bins_log_spaced_and_monotone():
-    bins = np.asarray(fsnet.depth_bins(num_bins=16, d_min=0.5, d_max=100.0))
+    bins = np.asarray(fsnet_depth.depth_bins(num_bins=16, d_min=0.5, d_max=100.0))
     expected = np.exp(np.log(0.5) + np.arange(16) * (np.log(100.0) - np.log(0.5)) / 16)
     np.testing.assert_allclose(bins, expected, rtol=1e-6)
     assert np.all(np.diff(bins) > 0)
@@ -37,7 +37,7 @@ def test_depth_bins_log_spaced_and_monotone():
 
 @pytest.mark.parametrize("head", ["multichannel", "sigmoid", "exp"])
 def test_shapes_at_four_scales_and_range(head):
-    model = fsnet.FSNetTiny(head=head, uncertainty=True)
+    model = fsnet_depth.FSNetDepthTiny(head=head, uncertainty=True)
     variables, out = _init_apply(model, _images())
     assert set(variables) == {"params", "batch_stats"}
     assert sorted(out["depth"]) == ["0", "1", "2", "3"]
@@ -59,7 +59,7 @@ def test_shapes_at_four_scales_and_range(head):
 
 
 def test_softmax_depth_equals_sum_of_probabilities_times_bins():
-    model = fsnet.FSNetTiny(return_logits=True, num_bins=8, d_min=1.0, d_max=50.0)
+    model = fsnet_depth.FSNetDepthTiny(return_logits=True, num_bins=8, d_min=1.0, d_max=50.0)
     _, out = _init_apply(model, _images(2))
     bins = np.exp(np.log(1.0) + np.arange(8) * (np.log(50.0) - np.log(1.0)) / 8)
     for s in ("0", "3"):
@@ -71,27 +71,27 @@ def test_softmax_depth_equals_sum_of_probabilities_times_bins():
 
 
 def test_multichannel_depth_clamps_logits():
-    bins = fsnet.depth_bins(num_bins=4, d_min=1.0, d_max=16.0)
+    bins = fsnet_depth.depth_bins(num_bins=4, d_min=1.0, d_max=16.0)
     big = jnp.array([[100.0, -100.0, 0.0, 0.0]])
     clamped = jnp.array([[10.0, -10.0, 0.0, 0.0]])
     np.testing.assert_allclose(
-        fsnet.multichannel_depth(big, bins), fsnet.multichannel_depth(clamped, bins)
+        fsnet_depth.multichannel_depth(big, bins), fsnet_depth.multichannel_depth(clamped, bins)
     )
 
 
 def test_sigmoid_head_formula():
     o = jnp.array([-30.0, 0.0, 30.0])
-    d = np.asarray(fsnet.sigmoid_depth(o, d_min=0.5, d_max=100.0))
+    d = np.asarray(fsnet_depth.sigmoid_depth(o, d_min=0.5, d_max=100.0))
     np.testing.assert_allclose(d[[0, 2]], [100.0, 0.5], rtol=1e-5)
     np.testing.assert_allclose(d[1], 1.0 / (0.01 + (2.0 - 0.01) * 0.5), rtol=1e-6)
 
 
 def test_camera_aware_bins_scale_depth_by_fx_over_base_fx():
-    model = fsnet.FSNetTiny(base_fx=500.0)
+    model = fsnet_depth.FSNetDepthTiny(base_fx=500.0)
     x = _images(3)
     fx = jnp.array([500.0, 1000.0])
     variables, out = _init_apply(model, x, fx)
-    plain = fsnet.FSNetTiny().apply(variables, x, train=False)
+    plain = fsnet_depth.FSNetDepthTiny().apply(variables, x, train=False)
     for s in ("0", "2"):
         d, d0 = np.asarray(out["depth"][s]), np.asarray(plain["depth"][s])
         np.testing.assert_allclose(d[0], d0[0], rtol=1e-6)
@@ -102,14 +102,17 @@ def test_camera_aware_bins_scale_depth_by_fx_over_base_fx():
 
 
 def test_bad_input_size_raises():
-    model = fsnet.FSNetTiny()
+    model = fsnet_depth.FSNetDepthTiny()
     with pytest.raises(ShapeError, match="divisible by 32"):
         model.init(jax.random.key(0), jnp.zeros((1, 48, 70, 3)), train=False)
 
 
 def test_resnet18_and_34_variants_shapes_and_channels():
     x = jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32)
-    for ctor, first_block in ((fsnet.FSNetR18, "layer3_1"), (fsnet.FSNetR34, "layer3_5")):
+    for ctor, first_block in (
+        (fsnet_depth.FSNetDepthR18, "layer3_1"),
+        (fsnet_depth.FSNetDepthR34, "layer3_5"),
+    ):
         model = ctor()
         shapes = jax.eval_shape(lambda v, m=model: m.init(jax.random.key(0), v, train=False), x)
         enc = shapes["params"]["encoder"]
@@ -133,7 +136,7 @@ def test_resnet18_and_34_variants_shapes_and_channels():
 def test_conv3x3_padding_matches_explicit_numpy_padding(mode):
     rng = np.random.default_rng(0)
     x = rng.normal(size=(1, 5, 6, 2)).astype(np.float32)
-    conv = fsnet.Conv3x3(3, padding_mode=mode, use_bias=False)
+    conv = fsnet_depth.Conv3x3(3, padding_mode=mode, use_bias=False)
     params = conv.init(jax.random.key(0), x)
     y = np.asarray(conv.apply(params, x))
     k = np.asarray(params["params"]["Conv_0"]["kernel"])

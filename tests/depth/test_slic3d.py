@@ -1,4 +1,4 @@
-"""Tests of jaxvision3d.postprocess.slic3d: Lab against scikit-image, the assignment against a plain
+"""Tests of jaxvision3d.depth.slic3d: Lab against scikit-image, the assignment against a plain
 NumPy SLIC with the same rules, and the 2D variant against ``skimage.segmentation.slic``."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from skimage import color, segmentation
 
+from jaxvision3d.depth import slic3d as S
 from jaxvision3d.errors import ShapeError
-from jaxvision3d.postprocess import slic3d as S
 
 
 def _kitti_rgb(data_dir, size=(640, 192)):

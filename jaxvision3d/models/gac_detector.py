@@ -9,7 +9,7 @@ Thesis chapter 2; reference visualDet3D ``GroundAwareYolo3D`` (PORTING_NOTES §2
 * regression branch: GAC block -> conv3x3-BN-ReLU -> conv3x3-BN-ReLU -> conv3x3 to ``A 12``, last
   conv zero-initialised.
 
-Outputs follow the anchor layout of `jaxvision3d.anchors` (``(y, x, anchor)`` flattening):
+Outputs follow the anchor layout of `jaxvision3d.detection` (``(y, x, anchor)`` flattening):
 ``cls_logits (B, N, C)``, ``facing_logits (B, N)``, ``reg (B, N, 12)`` and ``aux`` with the GAC
 sampling offsets.
 """
@@ -24,10 +24,10 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from jaxvision3d.models import gac as gac_lib
+from jaxvision3d.models import ground_aware as gac_lib
 from jaxvision3d.models import resnet
 
-__all__ = ["Mono3DDetector", "GAC_NECKS", "gac_detector_tiny"]
+__all__ = ["GACDetector", "GAC_NECKS", "gac_detector_tiny"]
 
 #: Regression-branch front ends: the full model and the thesis' ablations.
 GAC_NECKS: dict[str, Callable[..., nn.Module]] = {
@@ -37,7 +37,7 @@ GAC_NECKS: dict[str, Callable[..., nn.Module]] = {
 }
 
 
-class Mono3DDetector(nn.Module):
+class GACDetector(nn.Module):
     """Anchor-based one-stage monocular 3D detector with a ground-aware regression head.
 
     Attributes:
@@ -103,7 +103,7 @@ class Mono3DDetector(nn.Module):
 
 def gac_detector_tiny(num_classes: int = 1, num_anchors: int = 4, neck: str = "gac"):
     """A tiny variant for tests: one block per stage, 8-channel stem, narrow heads."""
-    return Mono3DDetector(
+    return GACDetector(
         num_classes=num_classes,
         num_anchors=num_anchors,
         backbone=resnet.ResNetTiny,

@@ -1,8 +1,8 @@
-"""FSNet depth network (thesis chapter 5): ResNet encoder + monodepth2-topology U-Net decoder.
+"""FSNet's depth network (thesis chapter 5): ResNet encoder + monodepth2-topology U-Net decoder.
 
 Self-supervised full-scale monocular depth trained with real poses (no pose network); this module
-is only the depth network. The training objective is in :mod:`jaxvision3d.losses.photometric`
-and :mod:`jaxvision3d.losses.distill`.
+is only the depth network. The training objective is in :mod:`jaxvision3d.depth.photometric`
+and :mod:`jaxvision3d.depth.distill`.
 
 Topology (monodepth2's ``DepthDecoder``, with FSNet's ``ConvBnReLU`` blocks)
 ---------------------------------------------------------------------------
@@ -63,19 +63,19 @@ __all__ = [
     "Conv3x3",
     "ConvBnReLU",
     "DepthDecoder",
-    "FSNet",
-    "FSNetR18",
-    "FSNetR34",
-    "FSNetStudentR18",
-    "FSNetTiny",
-    "FSNetTinyStudent",
+    "FSNetDepth",
+    "FSNetDepthR18",
+    "FSNetDepthR34",
+    "FSNetDepthStudentR18",
+    "FSNetDepthTiny",
+    "FSNetDepthTinyStudent",
     "depth_bins",
     "multichannel_depth",
     "sigmoid_depth",
 ]
 
 ModuleDef = Any
-Head = Literal["multichannel", "sigmoid", "exp"]
+DepthHead = Literal["multichannel", "sigmoid", "exp"]
 PaddingMode = Literal["edge", "reflect", "zeros"]
 
 _ENCODER_FEATURES = ("stem", "layer1", "layer2", "layer3", "layer4")
@@ -202,7 +202,7 @@ class DepthDecoder(nn.Module):
 
     num_ch_dec: Sequence[int] = (16, 32, 64, 128, 256)
     scales: Sequence[int] = (0, 1, 2, 3)
-    head: Head = "multichannel"
+    head: DepthHead = "multichannel"
     num_bins: int = 16
     d_min: float = 0.5
     d_max: float = 100.0
@@ -270,8 +270,8 @@ class DepthDecoder(nn.Module):
         return out
 
 
-class FSNet(nn.Module):
-    """FSNet depth network: ResNet encoder + :class:`DepthDecoder`.
+class FSNetDepth(nn.Module):
+    """FSNet's depth network: ResNet encoder + :class:`DepthDecoder`.
 
     Attributes:
       encoder: a ResNet constructor (``ResNet18`` default, ``ResNet34``, ``ResNetTiny``); called
@@ -287,7 +287,7 @@ class FSNet(nn.Module):
     encoder: ModuleDef = ResNet18
     num_ch_dec: Sequence[int] = (16, 32, 64, 128, 256)
     scales: Sequence[int] = (0, 1, 2, 3)
-    head: Head = "multichannel"
+    head: DepthHead = "multichannel"
     num_bins: int = 16
     d_min: float = 0.5
     d_max: float = 100.0
@@ -302,10 +302,10 @@ class FSNet(nn.Module):
         self, images: jax.Array, fx: jax.Array | None = None, *, train: bool
     ) -> dict[str, dict[str, jax.Array]]:
         if images.ndim != 4:
-            raise ShapeError(f"FSNet expects (B, H, W, C) images, got shape {images.shape}")
+            raise ShapeError(f"FSNetDepth expects (B, H, W, C) images, got shape {images.shape}")
         H, W = images.shape[1:3]
         if H % 32 or W % 32:
-            raise ShapeError(f"FSNet needs H and W divisible by 32, got {H}x{W}")
+            raise ShapeError(f"FSNetDepth needs H and W divisible by 32, got {H}x{W}")
         feats = self.encoder(dtype=self.dtype, name="encoder")(images, train=train)
         return DepthDecoder(
             num_ch_dec=self.num_ch_dec,
@@ -323,9 +323,9 @@ class FSNet(nn.Module):
         )([feats[k] for k in _ENCODER_FEATURES], fx, train=train)
 
 
-FSNetR18 = functools.partial(FSNet, encoder=ResNet18)
-FSNetR34 = functools.partial(FSNet, encoder=ResNet34)
-FSNetStudentR18 = functools.partial(FSNet, encoder=ResNet18, uncertainty=True)
+FSNetDepthR18 = functools.partial(FSNetDepth, encoder=ResNet18)
+FSNetDepthR34 = functools.partial(FSNetDepth, encoder=ResNet34)
+FSNetDepthStudentR18 = functools.partial(FSNetDepth, encoder=ResNet18, uncertainty=True)
 # Test variants: ResNetTiny encoder (8/8/16/32/64 channels) and a narrow decoder.
-FSNetTiny = functools.partial(FSNet, encoder=ResNetTiny, num_ch_dec=(4, 4, 8, 8, 16))
-FSNetTinyStudent = functools.partial(FSNetTiny, uncertainty=True)
+FSNetDepthTiny = functools.partial(FSNetDepth, encoder=ResNetTiny, num_ch_dec=(4, 4, 8, 8, 16))
+FSNetDepthTinyStudent = functools.partial(FSNetDepthTiny, uncertainty=True)

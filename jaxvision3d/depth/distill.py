@@ -22,8 +22,8 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
+from jaxvision3d.depth.photometric import scales_of, upsample_depth
 from jaxvision3d.errors import Jaxvision3dError, ShapeError
-from jaxvision3d.losses.photometric import scales_of, upsample_depth
 
 __all__ = ["distillation_loss", "laplacian_nll"]
 

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxvision3d import anchors as A
+from jaxvision3d import detection as A
 from jaxvision3d.errors import FileFormatError, Jaxvision3dError, ShapeError
 from jaxvision3d.geometry import boxes3d
 

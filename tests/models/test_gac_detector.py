@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from jaxvision3d.geometry import ground
-from jaxvision3d.models import gac, mono3d
+from jaxvision3d.models import gac_detector
+from jaxvision3d.models import ground_aware as gac
 
 P2_KITTI = np.array(
     [
@@ -68,7 +69,7 @@ def test_gac_samples_features_from_below():
 
 @pytest.mark.parametrize("neck", ["gac", "plain", "disparity"])
 def test_detector_shapes_and_zero_init(neck):
-    model = mono3d.gac_detector_tiny(num_classes=2, num_anchors=4, neck=neck)
+    model = gac_detector.gac_detector_tiny(num_classes=2, num_anchors=4, neck=neck)
     image = jax.random.normal(jax.random.key(0), (2, 64, 96, 3))
     P2 = jnp.stack([jnp.asarray(P2_KITTI) * jnp.array([[0.1], [0.1], [1.0]])] * 2)
     variables = model.init(
@@ -93,7 +94,7 @@ def test_detector_shapes_and_zero_init(neck):
 
 
 def test_detector_gradients_are_finite():
-    model = mono3d.gac_detector_tiny()
+    model = gac_detector.gac_detector_tiny()
     image = jax.random.normal(jax.random.key(0), (1, 32, 48, 3))
     P2 = (jnp.asarray(P2_KITTI) * jnp.array([[0.05], [0.05], [1.0]]))[None]
     variables = model.init(jax.random.key(1), image, P2, train=False)

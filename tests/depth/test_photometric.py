@@ -9,8 +9,8 @@ import numpy as np
 import optax
 import pytest
 
+from jaxvision3d.depth import photometric as ph
 from jaxvision3d.geometry import cameras, warp
-from jaxvision3d.losses import photometric as ph
 
 H, W = 24, 32
 NORMAL = np.array([0.0, -0.25, 1.0]) / np.linalg.norm([0.0, -0.25, 1.0])  # tilted plane

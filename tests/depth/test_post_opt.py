@@ -1,4 +1,4 @@
-"""Tests of jaxvision3d.postprocess.post_opt: the KKT solve against a generic least-squares solution
+"""Tests of jaxvision3d.depth.post_opt: the KKT solve against a generic least-squares solution
 of the same objective, the guards, gradients, and the scale recovery on the real KITTI sample."""
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
+from jaxvision3d.depth import post_opt as P
 from jaxvision3d.errors import ShapeError
 from jaxvision3d.eval import depth as depth_eval
-from jaxvision3d.postprocess import post_opt as P
 
 
 def _weights(c, sigma=20.0):

@@ -1,0 +1,508 @@
+"""GAC: the ground-aware monocular 3D detector assembled (thesis chapter 2).
+
+Everything a training run, a benchmark, an exporter or a notebook needs to build, train and run
+the detector, with the experiment's config (``experiments/gac_mono3d.py``) as the only input:
+
+* `make_model`: `jaxvision3d.models.gac_detector.GACDetector` (ResNet backbone, classification
+  branch, Ground-Aware-Convolution regression branch; thesis section 2.3, the GAC offset
+  ``dv = f_y h_cam / z - (v - c_y)`` of the virtual-disparity prior plus a learned residual);
+* `make_transforms` / `make_dataset` / `device_batch`: KITTI-layout samples through
+  calibration-consistent augmentation to fixed-shape device batches;
+* `compute_priors` and `AnchorTable`: the 3D anchors (`jaxvision3d.detection.grid`) with the
+  per-(class, scale, ratio) depth and orientation priors of the training set
+  (`jaxvision3d.detection.priors`, thesis section 2.3.1), and `anchor_masks`, the ground filter;
+* `make_loss_fn`: max-IoU assignment and the 12 encoded targets
+  (`jaxvision3d.detection.assignment`, `jaxvision3d.detection.coding`), focal + smooth-L1 + facing
+  losses (`jaxvision3d.detection.losses`, thesis eq. of section 2.3.3);
+* `postprocess` / `make_predict_fn`: score filter -> decode -> NMS -> 3D lifting -> yaw hill
+  climbing (thesis section 2.3.4), one way through `detection.coding`, `detection.nms` and
+  `detection.hill_climb`; `to_original_frame` maps 2D boxes back to the image before the crop and
+  resize.
+
+Reference code: visualDet3D ``GroundAwareYolo3D`` (PORTING_NOTES §2.1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvision3d.data import loader as loader_lib
+from jaxvision3d.data import transforms as T
+from jaxvision3d.detection import coding, losses
+from jaxvision3d.detection import priors as priors_lib
+from jaxvision3d.detection.assignment import build_targets
+from jaxvision3d.detection.grid import generate_anchors
+from jaxvision3d.detection.hill_climb import hill_climb
+from jaxvision3d.detection.nms import nms, select_topk
+from jaxvision3d.errors import ShapeError
+from jaxvision3d.geometry import boxes3d
+from jaxvision3d.io import cache_key
+from jaxvision3d.models import gac_detector, resnet
+
+__all__ = [
+    "AnchorTable",
+    "BACKBONES",
+    "BATCH_KEYS",
+    "anchor_masks",
+    "build_anchor_table",
+    "compute_priors",
+    "device_batch",
+    "make_dataset",
+    "make_loss_fn",
+    "make_model",
+    "make_predict_fn",
+    "make_transforms",
+    "postprocess",
+    "scales",
+    "to_original_frame",
+]
+
+BACKBONES = {
+    "tiny": resnet.ResNetTiny,
+    "resnet18": resnet.ResNet18,
+    "resnet34": resnet.ResNet34,
+    "resnet50": resnet.ResNet50,
+    "resnet101": resnet.ResNet101,
+}
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+#: What the train step takes from a host batch.
+BATCH_KEYS = (
+    "image",
+    "P2",
+    "boxes_2d",
+    "boxes_3d",
+    "alpha",
+    "classes",
+    "object_mask",
+    "batch_mask",
+)
+
+
+# ------------------------------------------------------------------------------------------ data
+def make_transforms(cfg, *, train: bool) -> T.Compose:
+    """Float conversion, photometric distortion (train), top crop, resize, mirror (train), ImageNet
+    normalisation; every step updates ``P2`` with the image."""
+    h, w = cfg.data.input_size
+    steps: list = [T.ConvertToFloat()]
+    if train and cfg.data.photometric:
+        steps.append(T.PhotometricDistort())
+    if cfg.data.crop_top:
+        steps.append(T.CropTop(top=cfg.data.crop_top))
+    steps.append(T.Resize(h, w))
+    if train and cfg.data.mirror:
+        steps.append(T.RandomMirror(0.5))
+    steps.append(T.Normalize(mean=IMAGENET_MEAN, std=IMAGENET_STD))
+    return T.Compose(steps)
+
+
+def make_dataset(cfg, folder, ids, *, train: bool) -> loader_lib.KittiObjectDataset:
+    """The KITTI-layout ``training`` folder's frames ``ids``; training adds the right images (when
+    configured), re-projected 2D boxes and the occlusion / depth filters."""
+    return loader_lib.KittiObjectDataset(
+        folder,
+        ids=ids,
+        classes=tuple(cfg.data.classes),
+        use_right_image=bool(train and cfg.data.use_right_image),
+        is_reproject=cfg.data.is_reproject if train else False,
+        max_occlusion=cfg.data.max_occlusion if train else None,
+        min_z=cfg.data.min_z if train else None,
+        skip_empty=False,
+    )
+
+
+def device_batch(batch: dict) -> dict:
+    """The arrays of `BATCH_KEYS` with the dtypes the jitted step takes."""
+    out = {k: np.asarray(batch[k]) for k in BATCH_KEYS}
+    out["image"] = out["image"].astype(np.float32)
+    out["P2"] = out["P2"].astype(np.float32)
+    out["classes"] = out["classes"].astype(np.int32)
+    return out
+
+
+# --------------------------------------------------------------------------- anchors and priors
+def scales(cfg) -> tuple[float, ...]:
+    """The anchor scales ``2^(i/4)``, ``i < anchors.num_scales``."""
+    return tuple(2.0 ** (i / 4.0) for i in range(cfg.anchors.num_scales))
+
+
+@dataclasses.dataclass(frozen=True)
+class AnchorTable:
+    """Static per-run arrays of the anchor head: the anchors and their prior table."""
+
+    anchors: jax.Array  # (N, 4) pixels of the network input
+    priors: jax.Array  # (N, C, 6, 2) [z, o1, o2, w, h, l] x [mean, std]
+
+
+def compute_priors(cfg, dataset, anchors: np.ndarray, cache: pathlib.Path):
+    """Per-bin priors over the training set seen through the test transforms (no mirror).
+
+    Cached in ``cache`` (an ``.npz``; written atomically).
+    """
+
+    def compute():
+        transform = make_transforms(cfg, train=False)
+        samples = [transform(dataset[i]) for i in range(len(dataset))]
+        batch = loader_lib.collate(samples, max_objects=cfg.data.max_objects, overflow="truncate")
+        boxes3d_ = batch["boxes_3d"]
+        return priors_lib.compute_anchor_priors(
+            anchors,
+            batch["boxes_2d"],
+            boxes3d_[..., 2],
+            batch["alpha"],
+            batch["classes"],
+            batch["object_mask"],
+            len(cfg.data.classes),
+            gt_dims=boxes3d_[..., [4, 3, 5]],  # [w, h, l]
+            fg_iou=cfg.anchors.fg_iou,
+            min_samples=cfg.anchors.min_samples,
+            orientation=cfg.anchors.orientation,
+            base_size=cfg.anchors.base_size,
+            ratios=tuple(cfg.anchors.ratios),
+            scales=scales(cfg),
+        )
+
+    return priors_lib.cached_anchor_priors(cache, compute)
+
+
+def build_anchor_table(cfg, folder, train_ids, cache_dir) -> AnchorTable:
+    """Anchors at the network input size and their priors over ``train_ids`` of ``folder``.
+
+    The priors are cached in ``cache_dir/anchor_priors_<key>.npz``, the key built from the data
+    set, the input geometry, the anchor settings and the classes.
+    """
+    h, w = cfg.data.input_size
+    anchors = generate_anchors(
+        (h, w),
+        stride=cfg.anchors.stride,
+        base_size=cfg.anchors.base_size,
+        ratios=tuple(cfg.anchors.ratios),
+        scales=scales(cfg),
+    )
+    key = cache_key(
+        [
+            str(folder),
+            train_ids[:5],
+            len(train_ids),
+            list(cfg.data.input_size),
+            cfg.data.crop_top,
+            cfg.anchors.to_dict(),
+            list(cfg.data.classes),
+        ],
+        length=12,
+    )
+    priors = compute_priors(
+        cfg,
+        make_dataset(cfg, folder, train_ids, train=False),
+        anchors,
+        pathlib.Path(cache_dir) / f"anchor_priors_{key}.npz",
+    )
+    return AnchorTable(jnp.asarray(anchors), jnp.asarray(priors.table(anchors), jnp.float32))
+
+
+def anchor_masks(cfg, table: AnchorTable, P2: jax.Array) -> jax.Array:
+    """Ground filter per image ``(B, N)`` (all True when ``anchors.filter`` is off)."""
+    if not cfg.anchors.filter:
+        return jnp.ones((P2.shape[0], table.anchors.shape[0]), bool)
+    return jax.vmap(
+        lambda P: priors_lib.anchor_ground_mask(
+            table.anchors,
+            table.priors,
+            P,
+            y_range=tuple(cfg.anchors.y_range),
+            x_max=cfg.anchors.x_max,
+        )
+    )(P2)
+
+
+# ------------------------------------------------------------------------------ model and loss
+def make_model(cfg) -> gac_detector.GACDetector:
+    return gac_detector.GACDetector(
+        num_classes=len(cfg.data.classes),
+        num_anchors=len(cfg.anchors.ratios) * cfg.anchors.num_scales,
+        backbone=functools.partial(BACKBONES[cfg.model.backbone], width=cfg.model.width),
+        cls_features=cfg.model.cls_features,
+        reg_features=cfg.model.reg_features or None,
+        neck=cfg.model.neck,
+        dropout=cfg.model.dropout,
+        stride=cfg.anchors.stride,
+    )
+
+
+def make_loss_fn(cfg, model, table: AnchorTable):
+    """``loss_fn(params, batch_stats, batch, key) -> (loss, (terms, new_batch_stats))``."""
+
+    def per_image(gt2d, gt3d, alpha, cls, mask, P2, amask):
+        return build_targets(
+            table.anchors,
+            table.priors,
+            gt2d,
+            gt3d,
+            alpha,
+            cls,
+            mask,
+            P2,
+            anchor_mask=amask,
+            fg_iou=cfg.anchors.fg_iou,
+            bg_iou=cfg.anchors.bg_iou,
+            low_quality=cfg.anchors.low_quality,
+            orientation=cfg.anchors.orientation,
+        )
+
+    def loss_fn(params, batch_stats, batch, key):
+        out, updates = model.apply(
+            {"params": params, "batch_stats": batch_stats},
+            batch["image"],
+            batch["P2"],
+            train=True,
+            rngs={"dropout": key},
+            mutable=["batch_stats"],
+        )
+        amask = anchor_masks(cfg, table, batch["P2"])
+        targets = jax.vmap(per_image)(
+            batch["boxes_2d"],
+            batch["boxes_3d"],
+            batch["alpha"],
+            batch["classes"],
+            batch["object_mask"],
+            batch["P2"],
+            amask,
+        )
+        loss, terms = losses.detection_loss(
+            out["cls_logits"],
+            out["reg"],
+            out["facing_logits"],
+            targets,
+            balance_weights=(cfg.loss.balance_weight,),
+            use_facing=cfg.anchors.orientation == "sin2a_cos2a",
+            batch_mask=batch["batch_mask"],
+        )
+        return loss, (terms, updates["batch_stats"])
+
+    return loss_fn
+
+
+# ------------------------------------------------------------------------------------ inference
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "score_threshold",
+        "nms_iou",
+        "max_candidates",
+        "max_detections",
+        "class_agnostic",
+        "orientation",
+        "refine",
+        "refine_classes",
+        "image_size",
+        "clip_boxes",
+        "min_depth",
+        "step",
+        "min_step",
+        "max_iter",
+    ),
+)
+def postprocess(
+    anchors,
+    cls_logits,
+    reg_preds,
+    facing_logits,
+    priors,
+    P2,
+    *,
+    anchor_mask=None,
+    score_threshold: float = 0.75,
+    nms_iou: float = 0.5,
+    max_candidates: int | None = None,
+    max_detections: int = 100,
+    class_agnostic: bool = True,
+    orientation: str = "sin2a_cos2a",
+    refine: bool = True,
+    refine_classes: tuple[int, ...] = (0,),
+    image_size: tuple[int, int] | None = (288, 1280),
+    clip_boxes: bool = True,
+    min_depth: float = 3.0,
+    step: float = 0.4,
+    min_step: float = 0.01,
+    max_iter: int = 64,
+) -> dict[str, jax.Array]:
+    """GAC inference tail for one image: score filter, decode, NMS, 3D lifting, hill climbing.
+
+    As the reference's ``get_bboxes``: the score of an anchor is its highest class probability
+    (sigmoid), kept when ``> score_threshold`` and inside ``anchor_mask``; anchors with a disabled
+    prior bin are dropped; 2D boxes are clipped to the image (``x1, y1 >= 0``, ``x2 <= W``, ``y2 <=
+    H``) before class-agnostic NMS; the kept boxes are lifted to KITTI boxes
+    (`coding.lift_to_3d`) and those of ``refine_classes`` with ``z > min_depth`` refined by
+    `jaxvision3d.detection.hill_climb.hill_climb`; ``alpha`` is then
+    recomputed from the refined ``ry`` with the projected-centre formula. ``max_candidates``
+    statically bounds the NMS input to the top-scoring anchors (None: all ``N`` anchors, fine
+    when ``N`` is already a few hundred). jit-compiled.
+
+    Args:
+      anchors: ``(N, 4)`` anchors, pixels.
+      cls_logits: ``(N, C)`` class logits.
+      reg_preds: ``(N, 12)`` regression outputs.
+      facing_logits: ``(N,)`` facing logits (ignored for ``orientation="sin_cos"``; may be None).
+      priors: ``(N, C, 6, 2)`` prior table.
+      P2: ``(3, 4)`` projection matrix of the network input image.
+      anchor_mask: optional ``(N,)`` bool ground filter.
+      score_threshold: minimum (exclusive) class probability.
+      nms_iou: NMS IoU threshold.
+      max_candidates: optional static top-k before decoding / NMS.
+      max_detections: ``K`` output slots.
+      class_agnostic: class-agnostic NMS (reference).
+      orientation: ``"sin2a_cos2a"`` or ``"sin_cos"``.
+      refine: run hill climbing.
+      refine_classes: classes refined (reference: class 0 only).
+      image_size: ``(H, W)`` for clipping 2D boxes and projected rectangles.
+      clip_boxes: clip the decoded 2D boxes to ``image_size``.
+      min_depth: hill climbing only for ``z >`` this, metres.
+      step: hill-climbing initial step, radians.
+      min_step: hill-climbing final step, radians.
+      max_iter: hill-climbing iteration bound.
+
+    Returns:
+      dict of ``K``-slot arrays, zero where ``valid`` is False: ``valid`` ``(K,)`` bool,
+      ``scores`` ``(K,)``, ``classes`` ``(K,)`` int32, ``boxes_2d`` ``(K, 4)``, ``boxes_3d``
+      ``(K, 7)`` KITTI ``[x, y, z, h, w, l, ry]``, ``alpha`` ``(K,)``, ``center_2d`` ``(K, 2)``
+      and ``anchor_index`` ``(K,)`` int32 (-1 in unused slots).
+    """
+    anchors = jnp.asarray(anchors)
+    logits = jnp.asarray(cls_logits)
+    n = anchors.shape[0]
+    if logits.ndim != 2 or logits.shape[0] != n:
+        raise ShapeError(f"cls_logits must be ({n}, C), got {tuple(logits.shape)}")
+    probs = jax.nn.sigmoid(logits)
+    score = jnp.max(probs, axis=-1)
+    label = jnp.argmax(probs, axis=-1).astype(jnp.int32)
+    ok = score > score_threshold
+    if anchor_mask is not None:
+        ok = ok & jnp.asarray(anchor_mask, bool)
+    facing = None if facing_logits is None else jnp.asarray(facing_logits).reshape(n)
+    idx = jnp.arange(n, dtype=jnp.int32)
+    if max_candidates is not None and max_candidates < n:
+        idx, ok = select_topk(score, max_candidates, valid=ok)
+    if facing is None:
+        facing_c = None if orientation == "sin_cos" else facing
+    else:
+        facing_c = facing[idx]
+    dec = coding.decode(
+        anchors[idx],
+        jnp.asarray(reg_preds)[idx],
+        facing_c,
+        jnp.asarray(priors)[idx],
+        label[idx],
+        orientation=orientation,
+    )
+    ok = ok & dec["valid"]
+    box2d = dec["box_2d"]
+    if clip_boxes and image_size is not None:
+        height, width = image_size
+        box2d = jnp.stack(
+            [
+                jnp.maximum(box2d[:, 0], 0.0),
+                jnp.maximum(box2d[:, 1], 0.0),
+                jnp.minimum(box2d[:, 2], width),
+                jnp.minimum(box2d[:, 3], height),
+            ],
+            axis=-1,
+        )
+    keep_idx, keep = nms(
+        box2d,
+        score[idx],
+        iou_threshold=nms_iou,
+        max_output=max_detections,
+        valid=ok,
+        classes=label[idx],
+        class_agnostic=class_agnostic,
+    )
+    j = jnp.clip(keep_idx, 0)
+    cls_k = label[idx][j]
+    center = dec["center_2d"][j]
+    box3d = coding.lift_to_3d(P2, center, dec["z"][j], dec["alpha"][j], dec["dims"][j])
+    alpha = dec["alpha"][j]
+    box2d_k = box2d[j]
+    if refine:
+        want = keep & jnp.isin(cls_k, jnp.asarray(refine_classes, jnp.int32))
+        box3d, _ = hill_climb(
+            box2d_k,
+            box3d,
+            P2,
+            mask=want,
+            image_size=image_size,
+            step=step,
+            min_step=min_step,
+            max_iter=max_iter,
+            min_depth=min_depth,
+        )
+        P = jnp.asarray(P2)
+        alpha = jnp.where(
+            want,
+            boxes3d.ry_to_alpha_from_u(box3d[:, 6], center[:, 0], fx=P[0, 0], cx=P[0, 2]),
+            alpha,
+        )
+
+    def z(x):
+        return jnp.where(keep.reshape(keep.shape + (1,) * (x.ndim - 1)), x, 0)
+
+    return {
+        "valid": keep,
+        "scores": z(score[idx][j]),
+        "classes": z(cls_k),
+        "boxes_2d": z(box2d_k),
+        "boxes_3d": z(box3d),
+        "alpha": z(alpha),
+        "center_2d": z(center),
+        "anchor_index": jnp.where(keep, idx[j], -1),
+    }
+
+
+def make_predict_fn(cfg, model, table: AnchorTable):
+    """``predict(variables, image (B, H, W, 3), P2 (B, 3, 4)) -> detections``, jitted: the network,
+    the ground filter and `postprocess` per image, plus the GAC offsets under ``"offset"``."""
+    h, w = cfg.data.input_size
+
+    @jax.jit
+    def predict(variables, image, P2):
+        out = model.apply(variables, image, P2, train=False)
+        amask = anchor_masks(cfg, table, P2)
+
+        def post(cls, reg, facing, P, m):
+            return postprocess(
+                table.anchors,
+                cls,
+                reg,
+                facing,
+                table.priors,
+                P,
+                anchor_mask=m,
+                score_threshold=cfg.eval.score_threshold,
+                nms_iou=cfg.eval.nms_iou,
+                max_candidates=min(512, int(table.anchors.shape[0])),
+                max_detections=cfg.eval.max_detections,
+                orientation=cfg.anchors.orientation,
+                refine=cfg.eval.hill_climb,
+                image_size=(h, w),
+            )
+
+        dets = jax.vmap(post)(out["cls_logits"], out["reg"], out["facing_logits"], P2, amask)
+        dets["offset"] = out["aux"].get("offset", jnp.zeros(out["reg"].shape[:1]))
+        return dets
+
+    return predict
+
+
+def to_original_frame(dets: dict, *, crop_top: int, scale: float) -> dict:
+    """Map network-image 2D boxes back to the original image (3D boxes are frame-independent)."""
+    boxes = np.array(dets["boxes_2d"], np.float64)
+    # Resize used the cv2 pixel-centre convention: u_net = (u + 0.5) s - 0.5.
+    boxes = (boxes + 0.5) / scale - 0.5
+    boxes[:, [1, 3]] += crop_top
+    return {**dets, "boxes_2d": boxes}
