@@ -4,21 +4,22 @@ Workdir layout (DESIGN.md): ``<workdir>/config.json``, ``<workdir>/metrics.jsonl
 per logged step: ``step``, ``time`` = wall-clock seconds since the epoch, then the metrics) and
 ``<workdir>/events/events.out.tfevents.*`` (TensorBoard scalars).
 
-The TensorBoard event files are written by a small built-in writer (TFRecord framing with masked
-CRC-32C, ``Event``/``Summary`` protobufs encoded by hand, scalars as ``simple_value``), so no
-TensorFlow, tensorboard or tensorboardX is needed; ``tensorboard --logdir runs/`` reads them.
-Only process 0 of a multi-host run writes.
+``metrics.jsonl`` is the record of a run. The TensorBoard event files are a view of it, written
+with ``tensorboardX.SummaryWriter`` (an optional dependency: ``pip install
+'jaxvision3d[tensorboard]'``; scalars as ``simple_value``, non-finite values left out);
+``tensorboard --logdir runs/`` reads them. Without tensorboardX the events are skipped with one
+warning per process and everything else works. Only process 0 of a multi-host run writes.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import pathlib
-import socket
-import struct
 import time
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -26,10 +27,8 @@ import jax
 import numpy as np
 
 __all__ = [
-    "EventFileWriter",
     "MetricWriter",
     "ProgressBar",
-    "crc32c",
     "read_metrics",
     "to_host",
     "write_config",
@@ -38,99 +37,28 @@ __all__ = [
 
 # ------------------------------------------------------------------------- TensorBoard events
 
-
-def _crc32c_table() -> list[int]:
-    table = []
-    for n in range(256):
-        c = n
-        for _ in range(8):
-            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1  # Castagnoli, reflected
-        table.append(c)
-    return table
+_tensorboard_warned = False
+_event_files = itertools.count()
 
 
-_CRC_TABLE = _crc32c_table()
-
-
-def crc32c(data: bytes) -> int:
-    """CRC-32C (Castagnoli) of ``data``, as used by TFRecord framing."""
-    crc = 0xFFFFFFFF
-    for b in data:
-        crc = _CRC_TABLE[(crc ^ b) & 0xFF] ^ (crc >> 8)
-    return crc ^ 0xFFFFFFFF
-
-
-def _masked_crc(data: bytes) -> int:
-    crc = crc32c(data)
-    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
-
-
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    value &= (1 << 64) - 1
-    while True:
-        bits = value & 0x7F
-        value >>= 7
-        if value:
-            out.append(bits | 0x80)
-        else:
-            out.append(bits)
-            return bytes(out)
-
-
-def _field_bytes(number: int, payload: bytes) -> bytes:
-    return _varint(number << 3 | 2) + _varint(len(payload)) + payload
-
-
-def _event(wall_time: float, step: int, *, file_version: str | None = None, scalars=()) -> bytes:
-    """Serialised ``tensorflow.Event`` (wall_time=1, step=2, file_version=3, summary=5)."""
-    msg = _varint(1 << 3 | 1) + struct.pack("<d", wall_time) + _varint(2 << 3 | 0) + _varint(step)
-    if file_version is not None:
-        msg += _field_bytes(3, file_version.encode())
-    if scalars:
-        summary = b""
-        for tag, value in scalars:  # Summary.Value: tag=1 (string), simple_value=2 (float)
-            val = _field_bytes(1, tag.encode()) + _varint(2 << 3 | 5) + struct.pack("<f", value)
-            summary += _field_bytes(1, val)
-        msg += _field_bytes(5, summary)
-    return msg
-
-
-class EventFileWriter:
-    """Append-only TensorBoard event file with scalar summaries.
-
-    Args:
-      logdir: folder of the event file (created).
-    """
-
-    def __init__(self, logdir: str | pathlib.Path):
-        self.logdir = pathlib.Path(logdir)
-        self.logdir.mkdir(parents=True, exist_ok=True)
-        name = f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}.{os.getpid()}"
-        self.path = self.logdir / name
-        self._file = open(self.path, "ab")  # noqa: SIM115 - closed in close()
-        self._record(_event(time.time(), 0, file_version="brain.Event:2"))
-        self.flush()
-
-    def _record(self, data: bytes) -> None:
-        header = struct.pack("<Q", len(data))
-        self._file.write(header + struct.pack("<I", _masked_crc(header)))
-        self._file.write(data + struct.pack("<I", _masked_crc(data)))
-
-    def scalars(self, step: int, values: Mapping[str, float], *, wall_time: float | None = None):
-        """Write one event holding the finite scalars ``values`` at ``step``."""
-        items = [(k, float(v)) for k, v in values.items() if math.isfinite(float(v))]
-        if items:
-            self._record(
-                _event(time.time() if wall_time is None else wall_time, int(step), scalars=items)
+def _summary_writer(logdir: pathlib.Path):
+    """A ``tensorboardX.SummaryWriter`` on ``logdir``, or None (one warning) without tensorboardX."""
+    global _tensorboard_warned
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        if not _tensorboard_warned:
+            _tensorboard_warned = True
+            warnings.warn(
+                "tensorboardX is not installed: no TensorBoard events are written "
+                "(metrics.jsonl still is); pip install 'jaxvision3d[tensorboard]'",
+                stacklevel=3,
             )
-
-    def flush(self) -> None:
-        self._file.flush()
-
-    def close(self) -> None:
-        if not self._file.closed:
-            self._file.close()
+        return None
+    # tensorboardX names the file by the second and the host only and opens it with "wb": the
+    # pid and a counter keep two writers of one process (a resumed fit) from overwriting.
+    suffix = f".{os.getpid()}.{next(_event_files)}"
+    return SummaryWriter(logdir=str(logdir), filename_suffix=suffix)
 
 
 # ------------------------------------------------------------------------- metrics and config
@@ -159,7 +87,8 @@ class MetricWriter:
 
     Args:
       workdir: the run folder (created).
-      tensorboard: also write ``events/`` (default True).
+      tensorboard: also write ``events/`` (default True; skipped with a warning when
+        tensorboardX is not installed).
       is_writer: write at all; default: ``jax.process_index() == 0``.
     """
 
@@ -178,7 +107,7 @@ class MetricWriter:
             self.workdir.mkdir(parents=True, exist_ok=True)
             self._jsonl = open(self.workdir / "metrics.jsonl", "a")  # noqa: SIM115
             if tensorboard:
-                self._events = EventFileWriter(self.workdir / "events")
+                self._events = _summary_writer(self.workdir / "events")
 
     @property
     def jsonl_path(self) -> pathlib.Path:
@@ -193,7 +122,9 @@ class MetricWriter:
             self._jsonl.write(json.dumps(line) + "\n")
             self._jsonl.flush()
             if self._events is not None:
-                self._events.scalars(int(step), host, wall_time=now)
+                for k, v in host.items():
+                    if math.isfinite(v):
+                        self._events.add_scalar(k, float(v), int(step), walltime=now)
                 self._events.flush()
         return host
 
