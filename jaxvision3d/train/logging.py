@@ -42,7 +42,7 @@ _event_files = itertools.count()
 
 
 def _summary_writer(logdir: pathlib.Path):
-    """A ``tensorboardX.SummaryWriter`` on ``logdir``, or None (one warning) without tensorboardX."""
+    """A ``tensorboardX.SummaryWriter`` on ``logdir``; None (one warning) without tensorboardX."""
     global _tensorboard_warned
     try:
         from tensorboardX import SummaryWriter
