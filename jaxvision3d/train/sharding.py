@@ -10,9 +10,28 @@ free (what PyTorch DDP needs SyncBN for), and one step on N devices equals one s
 with the same global batch up to float reassociation. Per-device statistics (unsynchronised BN)
 would need ``shard_map`` with a BatchNorm ``axis_name``; nothing here does that.
 
-Multi-host: each process loads its own slice of the global batch; :func:`shard_batch` assembles
-the global array with ``jax.make_array_from_process_local_data``. Call
-:func:`maybe_initialize_distributed` before anything touches the devices.
+Multi-host: one process per host, all running the same program. Call
+:func:`maybe_initialize_distributed` before anything touches the devices; then
+:func:`make_mesh` spans the devices of all processes, :func:`replicate` places the (identical on
+every process) state on all of them, each process loads only the rows
+:func:`process_batch_rows` gives it (``B / process_count`` rows of the global batch ``B``) and
+:func:`shard_batch` assembles the global array with ``jax.make_array_from_process_local_data``.
+Only process 0 writes logs (``MetricWriter``). ``tests/train/test_multihost.py`` checks that two
+processes equal one process with the same global batch.
+
+Cluster launch (same command on every host, only the process id differs)::
+
+    # host i of N (i = 0 .. N-1); host 0 runs the coordinator on a free port
+    JAX_COORDINATOR_ADDRESS=host0.example:1234 JAX_NUM_PROCESSES=N JAX_PROCESS_ID=i \\
+        python my_train.py ...
+
+where ``my_train.py`` calls :func:`maybe_initialize_distributed` first (the ``experiments/``
+command lines do not do so yet, nor load their rows with :func:`process_batch_rows`). Under
+SLURM (``srun --nodes=N --ntasks-per-node=1 python my_train.py``) or Open MPI (``mpirun -np N
+--map-by ppr:1:node python my_train.py``) no variables are needed: jax reads the process count,
+id and coordinator from the scheduler. CPU-only processes (tests, debugging) also need
+``jax.config.update("jax_cpu_collectives_implementation", "gloo")`` before the initialisation
+for cross-process collectives.
 
 On a CPU test with ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before jax is
 imported).
@@ -36,6 +55,7 @@ __all__ = [
     "jit_data_parallel",
     "make_mesh",
     "maybe_initialize_distributed",
+    "process_batch_rows",
     "replicate",
     "replicated_sharding",
     "shard_batch",
@@ -65,8 +85,27 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
 
     Arrays already placed that way are returned as they are (no copy): after a donating
     ``train_step`` consumed the result, the input's buffers are gone too.
+
+    Multi-host: every process passes the same values (e.g. the same ``model.init`` seed, or a
+    restored checkpoint); each process's devices get a copy of its own value (``device_put``
+    cannot target the other processes' devices). PRNG key arrays are replicated via their key
+    data.
     """
-    return jax.device_put(tree, replicated_sharding(mesh))
+    sharding = replicated_sharding(mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(lambda x: _replicate_global(x, sharding), tree)
+
+
+def _replicate_global(x: Any, sharding: NamedSharding) -> jax.Array:
+    if isinstance(x, jax.Array):
+        if x.sharding.is_equivalent_to(sharding, x.ndim):
+            return x
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            data = _replicate_global(jax.random.key_data(x), sharding)
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+    host = np.asarray(x)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
 
 
 def shard_batch(batch: Any, mesh: Mesh) -> Any:
@@ -114,6 +153,34 @@ def shard_batch(batch: Any, mesh: Mesh) -> Any:
             lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batch
         )
     return jax.device_put(batch, sharding)
+
+
+def process_batch_rows(global_batch_size: int, mesh: Mesh) -> slice:
+    """The rows of the global batch that this process must load and pass to :func:`shard_batch`.
+
+    The rows follow the mesh: those of the devices of this process, in mesh order (with
+    :func:`make_mesh`'s default ``jax.devices()`` order, process ``i`` of ``P`` gets rows
+    ``i * B / P`` to ``(i + 1) * B / P``). One process: ``slice(0, global_batch_size)``.
+
+    Raises:
+      ShapeError: ``global_batch_size`` is not divisible by the number of devices, or this
+        process's devices are not contiguous along the mesh (a hand-made device order).
+    """
+    n_devices = mesh.shape[DATA_AXIS]
+    if global_batch_size <= 0 or global_batch_size % n_devices:
+        raise ShapeError(
+            f"global batch size {global_batch_size} is not divisible by the {n_devices} devices "
+            "of the data axis"
+        )
+    indices = batch_sharding(mesh).addressable_devices_indices_map((global_batch_size,))
+    spans = sorted({(s[0].indices(global_batch_size)[:2]) for s in indices.values()})
+    for (_, stop), (start, _) in zip(spans, spans[1:], strict=False):
+        if stop != start:
+            raise ShapeError(
+                f"the devices of process {jax.process_index()} hold non-contiguous rows {spans} "
+                "of the global batch: order the mesh's devices by process"
+            )
+    return slice(spans[0][0], spans[-1][1])
 
 
 def jit_data_parallel(train_step: Callable, mesh: Mesh, *, donate_state: bool = True) -> Callable:
