@@ -627,38 +627,69 @@ def generate_scene(
     Returns:
       The scene; its world frame is the ego's left camera at time 0.
     """
-    for name, value in (
-        ("traffic_density", traffic_density),
-        ("parked_density", parked_density),
-        ("pedestrian_density", pedestrian_density),
-        ("cyclist_density", cyclist_density),
-        ("duration", duration),
-    ):
-        if not (np.isfinite(value) and value >= 0):
-            raise Jaxvision3dError(f"{name} must be finite and >= 0, got {value}")
-    if ego_speed is None:
-        ego_v = (0.0, 0.0)
-        ego_v0, ego_amp = 0.0, 0.0
-    else:
-        lo, hi = ego_speed
-        if not (0 <= lo <= hi):
-            raise Jaxvision3dError(
-                f"ego_speed must be (v_min, v_max) with 0 <= v_min <= v_max, got {ego_speed}"
-            )
-        ego_v0 = rng.uniform(lo, hi)
-        ego_amp = min(ego_v0 - lo, hi - ego_v0, 2.0) * rng.uniform(0.0, 1.0)
-        ego_v = (ego_v0 - ego_amp, ego_v0 + ego_amp)
+    _check_densities(
+        traffic_density=traffic_density,
+        parked_density=parked_density,
+        pedestrian_density=pedestrian_density,
+        cyclist_density=cyclist_density,
+        duration=duration,
+    )
+    ego_v, ego_v0, ego_amp = _sample_ego_speed(rng, ego_speed)
     travel = ego_v[1] * duration
     v_traffic = 15.0
     s_lo = s_range[0] - v_traffic * duration
     s_hi = s_range[1] + travel + v_traffic * duration
     road = generate_road(rng, s_min=s_lo - 60.0, s_max=s_hi + 60.0)
     b = _Builder(rng, road)
-    lw = road.lane_width
+    ego_lane, ego, ego_yaw_noise = _sample_ego_path(rng, road, ego_speed, ego_v0, ego_amp)
+    _add_traffic(b, ego_lane, ego_v, ego_speed is not None, s_lo, s_hi, traffic_density)
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        _populate_side(
+            b, side, sign, s_lo, s_hi, parked_density, pedestrian_density, cyclist_density
+        )
+    _add_skyline(b, s_lo, s_hi)
+    scene = _assemble_scene(
+        b,
+        ego,
+        ego_yaw_noise,
+        moving_ego=ego_speed is not None,
+        mount_height=mount_height,
+        shadows=shadows,
+        seed=seed,
+    )
+    if crossing:
+        scene = _add_crossing(
+            scene, rng, ego, b.structs, duration, pedestrian_density, cyclist_density
+        )
+    return scene
 
-    # --- ego --------------------------------------------------------------------------
+
+def _check_densities(**values: float) -> None:
+    for name, value in values.items():
+        if not (np.isfinite(value) and value >= 0):
+            raise Jaxvision3dError(f"{name} must be finite and >= 0, got {value}")
+
+
+def _sample_ego_speed(rng: np.random.Generator, ego_speed) -> tuple[tuple, float, float]:
+    """``((v_min, v_max), v0, amplitude)`` of the ego's speed (all 0 for a single frame)."""
+    if ego_speed is None:
+        return (0.0, 0.0), 0.0, 0.0
+    lo, hi = ego_speed
+    if not (0 <= lo <= hi):
+        raise Jaxvision3dError(
+            f"ego_speed must be (v_min, v_max) with 0 <= v_min <= v_max, got {ego_speed}"
+        )
+    ego_v0 = rng.uniform(lo, hi)
+    ego_amp = min(ego_v0 - lo, hi - ego_v0, 2.0) * rng.uniform(0.0, 1.0)
+    return (ego_v0 - ego_amp, ego_v0 + ego_amp), ego_v0, ego_amp
+
+
+def _sample_ego_path(
+    rng: np.random.Generator, road: Road, ego_speed, ego_v0: float, ego_amp: float
+) -> tuple[int, EgoPath, float]:
+    """The ego's lane, its path and the yaw noise of a single frame's camera."""
     ego_lane = int(rng.integers(road.lanes))
-    ego_d0 = (ego_lane + 0.5) * lw + rng.uniform(-0.25, 0.25)
+    ego_d0 = (ego_lane + 0.5) * road.lane_width + rng.uniform(-0.25, 0.25)
     if ego_speed is None:
         ego = EgoPath(0.0, ego_d0, 0.0, 0.0, 10.0, 0.0, 80.0, 0.0)
     else:
@@ -673,14 +704,27 @@ def generate_scene(
             float(rng.uniform(0, 2 * np.pi)),
         )
     ego_yaw_noise = 0.0 if ego_speed is not None else float(rng.normal(0.0, 0.03))
+    return ego_lane, ego, ego_yaw_noise
 
-    def car_class():
-        return "Van" if rng.random() < 0.15 else "Car"
 
-    # --- moving traffic, one speed per lane (no collisions) ---------------------------
+def _car_class(rng: np.random.Generator) -> str:
+    return "Van" if rng.random() < 0.15 else "Car"
+
+
+def _add_traffic(
+    b: _Builder,
+    ego_lane: int,
+    ego_v: tuple,
+    moving_ego: bool,
+    s_lo: float,
+    s_hi: float,
+    traffic_density: float,
+) -> None:
+    """Moving traffic on every lane, one speed per lane (no collisions)."""
+    rng, road = b.rng, b.road
     for side, sign in ((0, 1.0), (1, -1.0)):
         for lane in range(road.lanes):
-            d = sign * (lane + 0.5) * lw
+            d = sign * (lane + 0.5) * road.lane_width
             speed = rng.uniform(6.0, 14.0)
             spacing = 28.0 / max(traffic_density, 1e-6)
             if traffic_density <= 0:
@@ -689,11 +733,11 @@ def generate_scene(
             if is_ego_lane:
                 ahead_v = ego_v[1] + rng.uniform(0.5, 3.0)
                 behind_v = max(0.0, ego_v[0] - rng.uniform(0.5, 3.0))
-                if ego_speed is None:
+                if not moving_ego:
                     ahead_v = behind_v = 0.0
             pos = s_lo + rng.uniform(0, spacing)
             while pos < s_hi:
-                cls = car_class()
+                cls = _car_class(rng)
                 dims = sample_dims(rng, cls)
                 v = sign * speed
                 if is_ego_lane:
@@ -706,83 +750,117 @@ def generate_scene(
                 b.add_object(cls, dims, pos, d + rng.normal(0, 0.12), v, yaw + rng.normal(0, 0.02))
                 pos += dims[2] + 3.0 + rng.exponential(spacing)
 
-    # --- per side: bike lane, parking, sidewalk, verge ---------------------------------
-    for side, sign in ((0, 1.0), (1, -1.0)):
-        rs = road.sides[side]
-        if rs.bike > 0 and cyclist_density > 0:
-            speed = rng.uniform(3.0, 6.5)
-            pos = s_lo + rng.uniform(0, 40)
-            while pos < s_hi:
-                dims = sample_dims(rng, "Cyclist")
-                v = speed * (1 if sign > 0 else -1)
-                b.add_object(
-                    "Cyclist",
-                    dims,
-                    pos,
-                    sign * road.bike_centre(side),
-                    v,
-                    (0.0 if sign > 0 else np.pi) + rng.normal(0, 0.03),
-                )
-                pos += dims[2] + 4.0 + rng.exponential(70.0 / cyclist_density)
-        if rs.parking > 0 and parked_density > 0:
-            pos = s_lo + rng.uniform(0, 10)
-            while pos < s_hi:
-                if rng.random() < 0.25:  # an empty stretch
-                    pos += rng.uniform(5.0, 40.0)
-                    continue
-                cls = car_class()
-                dims = sample_dims(rng, cls)
-                flip = rng.random() < 0.15
-                yaw = (0.0 if sign > 0 else np.pi) + (np.pi if flip else 0.0) + rng.normal(0, 0.04)
-                b.add_object(
-                    cls,
-                    dims,
-                    pos + dims[2] / 2,
-                    sign * (road.parking_centre(side) + rng.normal(0, 0.08)),
-                    0.0,
-                    yaw,
-                )
-                pos += dims[2] + rng.uniform(0.6, 3.0) + rng.exponential(4.0 / parked_density)
-        # Pedestrians (and cyclists where there is no bike lane) in two strips of the sidewalk.
-        if pedestrian_density > 0:
-            start, width = road.sidewalk_start(side), rs.sidewalk
-            for frac in (max(0.5, 0.3 * width) / width, 0.72):
-                d = sign * (start + frac * width)
-                v = rng.uniform(0.6, 1.6) * rng.choice([-1.0, 1.0])
-                if rng.random() < 0.25:
-                    v = 0.0
-                riders = rs.bike == 0 and rng.random() < 0.3 * cyclist_density
-                if riders:
-                    v = np.sign(v or 1.0) * rng.uniform(2.5, 4.5)
-                pos = s_lo + rng.uniform(0, 10)
-                while pos < s_hi:
-                    cls = "Cyclist" if riders else "Pedestrian"
-                    dims = sample_dims(rng, cls)
-                    if v == 0:
-                        yaw = rng.uniform(-np.pi, np.pi)
-                    else:
-                        yaw = (0.0 if v > 0 else np.pi) + rng.normal(0, 0.08)
-                    b.add_object(cls, dims, pos, d + rng.normal(0, 0.05), v, yaw)
-                    gap = (120.0 if riders else 55.0) / pedestrian_density
-                    pos += max(dims[2], 0.8) + 0.8 + rng.exponential(gap)
-        _populate_verge(b, side, sign, s_lo, s_hi, parked_density)
-        # Poles with signs on the kerb.
-        pos = s_lo + rng.uniform(0, 30)
-        while pos < s_hi:
-            height = rng.uniform(3.5, 8.0)
-            d = sign * (road.kerb_start(side) + 0.125)
-            b.add_structure(pos, d, 0.0, height, 0.15, 0.15, MAT_POLE, [0.45, 0.46, 0.48])
-            if rng.random() < 0.6:
-                top = max(height - rng.uniform(0.2, 1.0), 3.4)
-                col = [[0.8, 0.1, 0.1], [0.1, 0.25, 0.7], [0.9, 0.9, 0.9], [0.9, 0.75, 0.1]][
-                    rng.integers(4)
-                ]
-                b.add_structure(
-                    pos + 0.1, d - sign * 0.12, top - 0.6, top, 0.05, 0.6, MAT_SIGN, col
-                )
-            pos += rng.uniform(18.0, 45.0)
 
-    # --- far skyline -------------------------------------------------------------------
+def _populate_side(
+    b: _Builder,
+    side: int,
+    sign: float,
+    s_lo: float,
+    s_hi: float,
+    parked_density: float,
+    pedestrian_density: float,
+    cyclist_density: float,
+) -> None:
+    """One side of the road: bike lane, parking, sidewalk, verge and kerb poles."""
+    rs = b.road.sides[side]
+    if rs.bike > 0 and cyclist_density > 0:
+        _add_bike_lane_cyclists(b, side, sign, s_lo, s_hi, cyclist_density)
+    if rs.parking > 0 and parked_density > 0:
+        _add_parked_cars(b, side, sign, s_lo, s_hi, parked_density)
+    if pedestrian_density > 0:
+        _add_sidewalk_users(b, side, sign, s_lo, s_hi, pedestrian_density, cyclist_density)
+    _populate_verge(b, side, sign, s_lo, s_hi, parked_density)
+    _add_kerb_poles(b, side, sign, s_lo, s_hi)
+
+
+def _add_bike_lane_cyclists(b: _Builder, side, sign, s_lo, s_hi, cyclist_density) -> None:
+    rng, road = b.rng, b.road
+    speed = rng.uniform(3.0, 6.5)
+    pos = s_lo + rng.uniform(0, 40)
+    while pos < s_hi:
+        dims = sample_dims(rng, "Cyclist")
+        v = speed * (1 if sign > 0 else -1)
+        b.add_object(
+            "Cyclist",
+            dims,
+            pos,
+            sign * road.bike_centre(side),
+            v,
+            (0.0 if sign > 0 else np.pi) + rng.normal(0, 0.03),
+        )
+        pos += dims[2] + 4.0 + rng.exponential(70.0 / cyclist_density)
+
+
+def _add_parked_cars(b: _Builder, side, sign, s_lo, s_hi, parked_density) -> None:
+    rng, road = b.rng, b.road
+    pos = s_lo + rng.uniform(0, 10)
+    while pos < s_hi:
+        if rng.random() < 0.25:  # an empty stretch
+            pos += rng.uniform(5.0, 40.0)
+            continue
+        cls = _car_class(rng)
+        dims = sample_dims(rng, cls)
+        flip = rng.random() < 0.15
+        yaw = (0.0 if sign > 0 else np.pi) + (np.pi if flip else 0.0) + rng.normal(0, 0.04)
+        b.add_object(
+            cls,
+            dims,
+            pos + dims[2] / 2,
+            sign * (road.parking_centre(side) + rng.normal(0, 0.08)),
+            0.0,
+            yaw,
+        )
+        pos += dims[2] + rng.uniform(0.6, 3.0) + rng.exponential(4.0 / parked_density)
+
+
+def _add_sidewalk_users(
+    b: _Builder, side, sign, s_lo, s_hi, pedestrian_density, cyclist_density
+) -> None:
+    """Pedestrians (and cyclists where there is no bike lane) in two strips of the sidewalk."""
+    rng, road = b.rng, b.road
+    rs = road.sides[side]
+    start, width = road.sidewalk_start(side), rs.sidewalk
+    for frac in (max(0.5, 0.3 * width) / width, 0.72):
+        d = sign * (start + frac * width)
+        v = rng.uniform(0.6, 1.6) * rng.choice([-1.0, 1.0])
+        if rng.random() < 0.25:
+            v = 0.0
+        riders = rs.bike == 0 and rng.random() < 0.3 * cyclist_density
+        if riders:
+            v = np.sign(v or 1.0) * rng.uniform(2.5, 4.5)
+        pos = s_lo + rng.uniform(0, 10)
+        while pos < s_hi:
+            cls = "Cyclist" if riders else "Pedestrian"
+            dims = sample_dims(rng, cls)
+            if v == 0:
+                yaw = rng.uniform(-np.pi, np.pi)
+            else:
+                yaw = (0.0 if v > 0 else np.pi) + rng.normal(0, 0.08)
+            b.add_object(cls, dims, pos, d + rng.normal(0, 0.05), v, yaw)
+            gap = (120.0 if riders else 55.0) / pedestrian_density
+            pos += max(dims[2], 0.8) + 0.8 + rng.exponential(gap)
+
+
+def _add_kerb_poles(b: _Builder, side, sign, s_lo, s_hi) -> None:
+    """Poles with signs on the kerb."""
+    rng, road = b.rng, b.road
+    pos = s_lo + rng.uniform(0, 30)
+    while pos < s_hi:
+        height = rng.uniform(3.5, 8.0)
+        d = sign * (road.kerb_start(side) + 0.125)
+        b.add_structure(pos, d, 0.0, height, 0.15, 0.15, MAT_POLE, [0.45, 0.46, 0.48])
+        if rng.random() < 0.6:
+            top = max(height - rng.uniform(0.2, 1.0), 3.4)
+            col = [[0.8, 0.1, 0.1], [0.1, 0.25, 0.7], [0.9, 0.9, 0.9], [0.9, 0.75, 0.1]][
+                rng.integers(4)
+            ]
+            b.add_structure(pos + 0.1, d - sign * 0.12, top - 0.6, top, 0.05, 0.6, MAT_SIGN, col)
+        pos += rng.uniform(18.0, 45.0)
+
+
+def _add_skyline(b: _Builder, s_lo: float, s_hi: float) -> None:
+    """Far buildings on both sides, beyond the verges."""
+    rng = b.rng
     for sign in (1.0, -1.0):
         pos = s_lo + rng.uniform(0, 60)
         while pos < s_hi + 150:
@@ -793,69 +871,80 @@ def generate_scene(
             b.add_structure(pos, d, 0.0, rng.uniform(10, 45), length, depth, MAT_BUILDING, col)
             pos += length + rng.uniform(10.0, 80.0)
 
-    # --- to arrays, in the ego frame at t = 0 ------------------------------------------
-    pose0 = ego.pose(road, 0.0)
-    yaw0 = float(np.arctan2(pose0[0, 2], pose0[0, 0])) + ego_yaw_noise
-    world_road = road.transformed(yaw0, float(pose0[0, 3]), float(pose0[2, 3]))
-    if ego_speed is None:
-        ego_out = None
-    else:
-        ego_out = ego
-    objs = b.objects
-    n = len(objs)
-    obj_class = np.array([o[0] for o in objs], np.int64).reshape(n)
-    obj_dims = np.array([o[1] for o in objs], np.float64).reshape(n, 3)
-    obj_s = np.array([o[2] for o in objs], np.float64).reshape(n)
-    obj_d = np.array([o[3] for o in objs], np.float64).reshape(n)
-    obj_v = np.array([o[4] for o in objs], np.float64).reshape(n)
-    obj_yaw = np.array([o[5] for o in objs], np.float64).reshape(n)
-    q = len(b.parts)
-    parts = Primitives(
-        center=np.array([p[1] for p in b.parts], np.float64).reshape(q, 3),
-        half=np.array([p[2] for p in b.parts], np.float64).reshape(q, 3),
+
+def _part_primitives(rows: list[tuple], rng: np.random.Generator) -> Primitives:
+    """Object parts ``(owner, centre, half, material, colour)`` as primitives in object frames
+    (texture seeds drawn from ``rng``)."""
+    q = len(rows)
+    return Primitives(
+        center=np.array([r[1] for r in rows], np.float64).reshape(q, 3),
+        half=np.array([r[2] for r in rows], np.float64).reshape(q, 3),
         yaw=np.zeros(q),
-        material=np.array([p[3] for p in b.parts], np.int64).reshape(q),
-        colour=np.array([p[4] for p in b.parts], np.float64).reshape(q, 3),
+        material=np.array([r[3] for r in rows], np.int64).reshape(q),
+        colour=np.array([r[4] for r in rows], np.float64).reshape(q, 3),
         seed=rng.uniform(0, 1000, q),
-        owner=np.array([p[0] for p in b.parts], np.int64).reshape(q),
+        owner=np.array([r[0] for r in rows], np.int64).reshape(q),
     )
-    m = len(b.structs)
-    st_s = np.array([st[0] for st in b.structs], np.float64).reshape(m)
-    st_d = np.array([st[1] for st in b.structs], np.float64).reshape(m)
+
+
+def _structure_primitives(
+    structs: list[tuple], world_road: Road, mount_height: float, rng: np.random.Generator
+) -> Primitives:
+    """Structures ``(s, d, y_centre, half, yaw_offset, material, colour)`` in the world frame."""
+    m = len(structs)
+    st_s = np.array([st[0] for st in structs], np.float64).reshape(m)
+    st_d = np.array([st[1] for st in structs], np.float64).reshape(m)
     sx, sz = world_road.point(st_s, st_d)
-    st_y = mount_height + np.array([st[2] for st in b.structs], np.float64).reshape(m)
-    structures = Primitives(
+    st_y = mount_height + np.array([st[2] for st in structs], np.float64).reshape(m)
+    return Primitives(
         center=np.stack([sx, st_y, sz], -1),
-        half=np.array([st[3] for st in b.structs], np.float64).reshape(m, 3),
-        yaw=world_road.ry(st_s) + np.array([st[4] for st in b.structs], np.float64).reshape(m),
-        material=np.array([st[5] for st in b.structs], np.int64).reshape(m),
-        colour=np.array([st[6] for st in b.structs], np.float64).reshape(m, 3),
+        half=np.array([st[3] for st in structs], np.float64).reshape(m, 3),
+        yaw=world_road.ry(st_s) + np.array([st[4] for st in structs], np.float64).reshape(m),
+        material=np.array([st[5] for st in structs], np.int64).reshape(m),
+        colour=np.array([st[6] for st in structs], np.float64).reshape(m, 3),
         seed=rng.uniform(0, 1000, m),
         owner=np.full(m, -1, np.int64),
     )
+
+
+def _assemble_scene(
+    b: _Builder,
+    ego: EgoPath,
+    ego_yaw_noise: float,
+    *,
+    moving_ego: bool,
+    mount_height: float,
+    shadows: bool,
+    seed: int,
+) -> Scene:
+    """The builder's objects and structures as arrays, in the ego frame at t = 0; then the
+    lighting and the asphalt tone (drawn last)."""
+    rng, road = b.rng, b.road
+    pose0 = ego.pose(road, 0.0)
+    yaw0 = float(np.arctan2(pose0[0, 2], pose0[0, 0])) + ego_yaw_noise
+    world_road = road.transformed(yaw0, float(pose0[0, 3]), float(pose0[2, 3]))
+    objs = b.objects
+    n = len(objs)
+    parts = _part_primitives(b.parts, rng)
+    structures = _structure_primitives(b.structs, world_road, mount_height, rng)
     lighting = sample_lighting(rng, shadows=shadows)
     asphalt_tone = float(rng.uniform(0.2, 0.3))
-    scene = Scene(
+    return Scene(
         road=world_road,
         mount_height=float(mount_height),
         lighting=lighting,
-        obj_class=obj_class,
-        obj_dims=obj_dims,
-        obj_s=obj_s,
-        obj_d=obj_d,
-        obj_v=obj_v,
-        obj_yaw=obj_yaw,
+        obj_class=np.array([o[0] for o in objs], np.int64).reshape(n),
+        obj_dims=np.array([o[1] for o in objs], np.float64).reshape(n, 3),
+        obj_s=np.array([o[2] for o in objs], np.float64).reshape(n),
+        obj_d=np.array([o[3] for o in objs], np.float64).reshape(n),
+        obj_v=np.array([o[4] for o in objs], np.float64).reshape(n),
+        obj_yaw=np.array([o[5] for o in objs], np.float64).reshape(n),
         parts=parts,
         structures=structures,
-        ego=ego_out,
+        ego=ego if moving_ego else None,
         seed=int(seed),
         asphalt_tone=asphalt_tone,
     )
-    if crossing:
-        scene = _add_crossing(
-            scene, rng, ego, b.structs, duration, pedestrian_density, cyclist_density
-        )
-    return scene
 
 
 # =====================================================================================
@@ -1082,18 +1171,7 @@ def _add_crossing(
                 CLASSES[tr.cls[n + k]], tr.dims[n + k], rng
             ):
                 rows.append((n + k, centre, half, material, colour))
-        q = len(rows)
-        parts.append(
-            Primitives(
-                center=np.array([r[1] for r in rows], np.float64).reshape(q, 3),
-                half=np.array([r[2] for r in rows], np.float64).reshape(q, 3),
-                yaw=np.zeros(q),
-                material=np.array([r[3] for r in rows], np.int64).reshape(q),
-                colour=np.array([r[4] for r in rows], np.float64).reshape(q, 3),
-                seed=rng.uniform(0, 1000, q),
-                owner=np.array([r[0] for r in rows], np.int64).reshape(q),
-            )
-        )
+        parts.append(_part_primitives(rows, rng))
     parts = Primitives.concatenate(parts)
     keep = ~tr.removed
     new_index = np.cumsum(keep) - 1
