@@ -310,6 +310,35 @@ def render_view(
       Jaxvision3dError: an unknown camera, a pose that is not level, or a rig mounted at
         another height than the scene was generated for.
     """
+    T_world_cam, theta, pos = _camera_in_world(scene, rig, T_world_cam, time, camera)
+    H, W = rig.height, rig.width
+    rays = _rays(rig)
+    n_obj = scene.num_objects
+    ct, st = np.cos(theta), np.sin(theta)
+    boxes, casters = _boxes_in_view(scene, rig, rays, time, theta, ct, st, pos)
+    obj_win, batched = _object_windows(boxes, n_obj, H, W, rays.pinhole)
+    zbuf, pid, amodal = _zbuffer(rays, boxes, obj_win, batched, n_obj, H, W)
+    px = _classify_pixels(zbuf, pid, boxes.owner, rays)
+    image, refl = _shade_view(scene, rig, rays, px, boxes, casters, ct, st, pos)
+    visible, vbox = _object_visibility(px, n_obj, H, W)
+    return View(
+        image=image,
+        depth=px.depth.reshape(H, W),
+        distance=px.distance.reshape(H, W),
+        instance=px.owner_flat.reshape(H, W),
+        surface=px.surface.reshape(H, W),
+        reflectance=refl.reshape(H, W),
+        amodal_pixels=np.maximum(amodal, visible),
+        visible_pixels=visible,
+        visible_box=vbox,
+        T_world_cam=T_world_cam,
+        time=float(time),
+    )
+
+
+def _camera_in_world(scene, rig, T_world_cam, time, camera) -> tuple[np.ndarray, float, np.ndarray]:
+    """``(T_world_cam, yaw theta, position)`` of the rendered camera, checked level, at height 0
+    and on a rig mounted as high as the scene's camera."""
     if camera not in (0, 1, 2, 3):
         raise Jaxvision3dError(f"camera must be 2 (left) or 3 (right), got {camera!r}")
     if T_world_cam is None:
@@ -331,15 +360,26 @@ def render_view(
             f"rig {rig.name!r} is mounted {rig.mount_height} m high but the scene was generated "
             f"for {scene.mount_height} m; generate the scene with mount_height=rig.mount_height"
         )
-    H, W = rig.height, rig.width
-    HW = H * W
-    rays = _rays(rig)
-    lit = scene.lighting
-    n_obj = scene.num_objects
+    return T_world_cam, theta, pos
 
-    # --- primitives in the camera frame ------------------------------------------------
+
+@dataclasses.dataclass
+class _Boxes:
+    """The primitives a view ray-casts (those with a pixel window), in its camera frame."""
+
+    prims: sc.Primitives
+    win: np.ndarray  # (B, 4) int64 pixel windows [v0, v1) x [u0, u1)
+    owner: np.ndarray  # (B,) labelled object, -1 for structures
+    center: np.ndarray  # (B, 3) camera frame
+    half: np.ndarray  # (B, 3)
+    cos_y: np.ndarray  # (B,) of the yaw in the camera frame
+    sin_y: np.ndarray
+
+
+def _boxes_in_view(scene, rig, rays, time, theta, ct, st, pos) -> tuple[_Boxes, tuple]:
+    """The boxes to cast and the shadow casters ``(half, centre, yaw)`` (camera frame)."""
+    H, W = rig.height, rig.width
     prims = scene.primitives(time)
-    ct, st = np.cos(theta), np.sin(theta)
     rel = prims.center - pos
     cam_c = np.stack(
         [ct * rel[:, 0] - st * rel[:, 2], rel[:, 1], st * rel[:, 0] + ct * rel[:, 2]], -1
@@ -358,12 +398,22 @@ def render_view(
     else:
         win, wok = _fisheye_windows(rig, cam_c, radius[keep])
     todo = np.flatnonzero(wok)
-    win = win[todo]
-    owner = prims.owner[todo]
-    cos_y, sin_y = np.cos(cam_yaw[todo]), np.sin(cam_yaw[todo])
-    center, half = cam_c[todo], prims.half[todo]
+    boxes = _Boxes(
+        prims=prims.select(todo),
+        win=win[todo],
+        owner=prims.owner[todo],
+        center=cam_c[todo],
+        half=prims.half[todo],
+        cos_y=np.cos(cam_yaw[todo]),
+        sin_y=np.sin(cam_yaw[todo]),
+    )
+    return boxes, casters
 
-    # Union windows of each object's parts (its amodal mask lives there).
+
+def _object_windows(boxes: _Boxes, n_obj: int, H: int, W: int, pinhole: bool) -> tuple:
+    """Union windows ``(O, 4)`` of each object's parts (its amodal mask lives there) and which
+    boxes ``(B,)`` are cast in one batch (those of small objects and small structures)."""
+    win, owner = boxes.win, boxes.owner
     obj_win = np.zeros((n_obj, 4), np.int64)
     obj_win[:, 0], obj_win[:, 2] = H, W
     own = owner >= 0
@@ -378,27 +428,28 @@ def render_view(
         obj_win[:, 3] - obj_win[:, 2], 0
     )
     batched = np.where(own, obj_area[np.maximum(owner, 0)] <= _BATCH_AREA, area <= _BATCH_AREA)
-    if not rays.pinhole:
+    if not pinhole:
         batched[:] = False
+    return obj_win, batched
 
-    # --- z-buffer: ground, then boxes -------------------------------------------------
+
+def _zbuffer(rays, boxes: _Boxes, obj_win, batched, n_obj: int, H: int, W: int) -> tuple:
+    """z-buffer ``(H, W)`` float32 (ground, then boxes; inf without a hit), nearest box index
+    ``(H, W)`` int32 (-1: none) and amodal pixel counts ``(O,)``."""
+    win, owner = boxes.win, boxes.owner
     zbuf = np.array(np.broadcast_to(rays.t_ground, (H, W)), dtype=np.float32)
     pid = np.full((H, W), -1, np.int32)
     amodal = np.zeros(n_obj, np.int64)
     amodal_masks: dict[int, np.ndarray] = {}
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        slabs = _ragged_slabs(rays, center, half, cos_y, sin_y, win) if rays.pinhole else None
+        slabs = (
+            _ragged_slabs(rays, boxes.center, boxes.half, boxes.cos_y, boxes.sin_y, win)
+            if rays.pinhole
+            else None
+        )
         for j in np.flatnonzero(~batched):
             v0, v1, u0, u1 = (int(x) for x in win[j])
-            if slabs is not None:
-                colptr, rowptr, tn_xz, tf_xz, tn_y, tf_y = slabs
-                c0, r0 = colptr[j], rowptr[j]
-                cx_ = slice(c0, c0 + u1 - u0)
-                ry_ = slice(r0, r0 + v1 - v0)
-                tn = np.maximum(tn_xz[None, cx_], tn_y[ry_, None])
-                tf = np.minimum(tf_xz[None, cx_], tf_y[ry_, None])
-            else:
-                tn, tf = _slab_2d(rays, center[j], half[j], cos_y[j], sin_y[j], v0, v1, u0, u1)
+            tn, tf = _box_slab(rays, boxes, slabs, j, v0, v1, u0, u1)
             hit = (tn <= tf) & (tn > _NEAR)
             zw = zbuf[v0:v1, u0:u1]
             closer = hit & (tn < zw)
@@ -418,8 +469,42 @@ def render_view(
     if not rays.pinhole:
         zbuf[~rays.valid] = np.inf
         pid[~rays.valid] = -1
+    return zbuf, pid, amodal
 
-    # --- classification, geometry -----------------------------------------------------
+
+def _box_slab(rays, boxes: _Boxes, slabs, j: int, v0, v1, u0, u1) -> tuple:
+    """Slab interval ``(tn, tf)`` of box ``j`` over its window (from the ragged pinhole tables
+    when given, else :func:`_slab_2d`)."""
+    if slabs is None:
+        return _slab_2d(
+            rays, boxes.center[j], boxes.half[j], boxes.cos_y[j], boxes.sin_y[j], v0, v1, u0, u1
+        )
+    colptr, rowptr, tn_xz, tf_xz, tn_y, tf_y = slabs
+    c0, r0 = colptr[j], rowptr[j]
+    cx_ = slice(c0, c0 + u1 - u0)
+    ry_ = slice(r0, r0 + v1 - v0)
+    tn = np.maximum(tn_xz[None, cx_], tn_y[ry_, None])
+    tf = np.minimum(tf_xz[None, cx_], tf_y[ry_, None])
+    return tn, tf
+
+
+@dataclasses.dataclass
+class _Pixels:
+    """Flat per-pixel classification and geometry of a view."""
+
+    zflat: np.ndarray  # z-buffer (ray parameters), inf without a hit
+    pflat: np.ndarray  # box index, -1 for none
+    pid1: np.ndarray  # pflat + 1 (index of the per-box tables with entry 0 for no box)
+    finite: np.ndarray  # a ground or box hit
+    box_idx: np.ndarray  # flat indices of box pixels
+    ground_idx: np.ndarray  # flat indices of ground pixels
+    owner_flat: np.ndarray  # int32 labelled object, -1 elsewhere
+    surface: np.ndarray  # uint8 0 sky / no ray, 1 ground, 2 structure, 3 object
+    distance: np.ndarray  # float32 along the ray, 0 for sky
+    depth: np.ndarray  # float32 z-depth, 0 for sky
+
+
+def _classify_pixels(zbuf, pid, owner, rays) -> _Pixels:
     zflat, pflat = zbuf.reshape(-1), pid.reshape(-1)
     finite = np.isfinite(zflat)  # box pixels are always finite
     is_box = pflat >= 0
@@ -435,12 +520,22 @@ def render_view(
     depth = t_flat.copy() if rays.px_dz64 is None else t_flat * rays.px_dz64
     if not rays.pinhole:
         depth = np.maximum(depth, 0.0)
+    return _Pixels(
+        zflat, pflat, pid1, finite, box_idx, ground_idx, owner_flat, surface, distance, depth
+    )
 
-    # --- shading ------------------------------------------------------------------------
-    # Colours are planar, (3, pixels): per-channel rows are contiguous, which is several times
-    # faster in numpy than the columns of an (pixels, 3) array. Each group of pixels (sky,
-    # ground, boxes) is quantised on its own (cv2.convertScaleAbs: round(255 exposure colour),
-    # saturated) and written into the uint8 planes of the image.
+
+def _shade_view(scene, rig, rays, px: _Pixels, boxes: _Boxes, casters, ct, st, pos) -> tuple:
+    """The ``(H, W, 3)`` uint8 image and the ``(H * W,)`` float32 reflectance of a view.
+
+    Colours are planar, (3, pixels): per-channel rows are contiguous, which is several times
+    faster in numpy than the columns of an (pixels, 3) array. Each group of pixels (sky,
+    ground, boxes) is quantised on its own (cv2.convertScaleAbs: round(255 exposure colour),
+    saturated) and written into the uint8 planes of the image.
+    """
+    H, W = rig.height, rig.width
+    HW = H * W
+    lit = scene.lighting
     L = lit.sun
     L_cam = np.array([ct * L[0] - st * L[2], L[1], st * L[0] + ct * L[2]])
     alpha = 255.0 * lit.exposure
@@ -455,23 +550,24 @@ def render_view(
     refl = np.zeros(HW, np.float32)
     clouds = _textures(scene.seed)[1]
     if rays.pinhole and H >= 4 * _SKY_FACTOR and W >= 4 * _SKY_FACTOR:
-        if not finite.all():
+        if not px.finite.all():
             # The sky image over the rows where there can be sky; ground and box pixels there
             # are overwritten below.
             sky = _coarse_sky(rig, ct, st, lit, clouds)
             put(slice(0, sky.shape[1]), sky)
     else:
-        sky_idx = np.flatnonzero(~finite & np.broadcast_to(rays.valid, (H, W)).reshape(-1))
+        sky_idx = np.flatnonzero(~px.finite & np.broadcast_to(rays.valid, (H, W)).reshape(-1))
         if sky_idx.size:
             put(sky_idx, _sky_colour(rays, sky_idx, ct, st, lit, clouds))
+    ground_idx, box_idx = px.ground_idx, px.box_idx
     if ground_idx.size:
         col, refl[ground_idx] = _shade_ground(
-            scene, rig, rays, ground_idx, zflat, distance, casters, L_cam, ct, st, pos
+            scene, rig, rays, ground_idx, px.zflat, px.distance, casters, L_cam, ct, st, pos
         )
         put(ground_idx, col)
     if box_idx.size:
         # Sorted by material, so that each material's code works on a contiguous slice.
-        mat_px = np.concatenate([[0], prims.material[todo]]).astype(np.uint8).take(pid1[box_idx])
+        mat_px = np.concatenate([[0], boxes.prims.material]).astype(np.uint8).take(px.pid1[box_idx])
         order = np.argsort(mat_px, kind="stable")
         box_idx = box_idx[order]
         col, refl[box_idx] = _shade_boxes(
@@ -479,21 +575,28 @@ def render_view(
             rays,
             box_idx,
             mat_px[order],
-            pflat,
-            zflat,
-            distance,
-            prims.select(todo),
-            center,
-            cos_y,
-            sin_y,
+            px.pflat,
+            px.zflat,
+            px.distance,
+            boxes.prims,
+            boxes.center,
+            boxes.cos_y,
+            boxes.sin_y,
             L_cam,
         )
         put(box_idx, col)
     image = cv2.merge([planes[c].reshape(H, W) for c in range(3)])
     if not rays.pinhole:
         image[~rays.valid] = 0
+    return image, refl
 
-    # --- per-object visibility ----------------------------------------------------------
+
+def _object_visibility(px: _Pixels, n_obj: int, H: int, W: int) -> tuple:
+    """Visible pixel counts ``(O,)`` and boxes ``(O, 4)`` (NaN where none) of the objects.
+
+    Both are order-free reductions (counts, minima, maxima) over the box pixels.
+    """
+    box_idx, owner_flat = px.box_idx, px.owner_flat
     vis_idx = box_idx[owner_flat[box_idx] >= 0]
     o = owner_flat[vis_idx]
     visible = np.bincount(o, minlength=n_obj).astype(np.int64)
@@ -513,19 +616,7 @@ def render_view(
         edges[:, [0, 2]] = _uclip(edges[:, [0, 2]], 0.0, W - 1.0)
         edges[:, [1, 3]] = _uclip(edges[:, [1, 3]], 0.0, H - 1.0)
         vbox[seen] = edges[seen]
-    return View(
-        image=image,
-        depth=depth.reshape(H, W),
-        distance=distance.reshape(H, W),
-        instance=owner_flat.reshape(H, W),
-        surface=surface.reshape(H, W),
-        reflectance=refl.reshape(H, W),
-        amodal_pixels=np.maximum(amodal, visible),
-        visible_pixels=visible,
-        visible_box=vbox,
-        T_world_cam=T_world_cam,
-        time=float(time),
-    )
+    return visible, vbox
 
 
 def _shade_ground(scene, rig, rays, idx, zflat, distance, casters, L_cam, ct, st, pos):
