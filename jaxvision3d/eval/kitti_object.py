@@ -615,6 +615,45 @@ def evaluate_detailed(
       n}, "thresholds": {same keys as curves: score thresholds}, "overlaps": per-class overlap
       sets used, "compute_aos": bool}``.
     """
+    _check_options(height_convention, metrics, gt_annotations, predictions)
+    classes = tuple(classes)
+    ov_sets = _resolve_overlaps(classes, overlaps)
+    if neighbours is None:
+        neighbours = DEFAULT_NEIGHBOURS
+    neigh = {k.lower(): tuple(n.lower() for n in v) for k, v in neighbours.items()}
+    gts, dts = _checked_frames(gt_annotations, predictions, frame_ids)
+    if compute_aos is None:
+        compute_aos = _predictions_have_alpha(dts)
+    want_aos = compute_aos and "aos" in metrics
+
+    gt = _flatten(gts)
+    dt = _flatten(dts)
+    _check_finite(gt, "ground-truth", frame_ids, need_score=False)
+    _check_finite(dt, "prediction", frame_ids, need_score=True)
+    pairs = _pair_tables(gt, dt, [c.lower() for c in classes], neigh, metrics, want_aos)
+    out = {"metrics": {}, "curves": {}, "thresholds": {}, "num_valid_gt": {}}
+    for cls in classes:
+        c = cls.lower()
+        valid_class = np.where(gt.name == c, 1, np.where(np.isin(gt.name, neigh.get(c, ())), 0, -1))
+        for d, diff in enumerate(DIFFICULTIES):
+            gt_ign, det_ign = _ignore_flags(gt, dt, c, valid_class, d, height_convention)
+            n_valid = int(np.count_nonzero(gt_ign == 0))
+            out["num_valid_gt"][f"{cls}/{diff}"] = n_valid
+            key = f"{cls}/{{}}/{diff}"
+            _curves_of(
+                out, key, pairs, gt_ign, det_ign, n_valid, dt.score, ov_sets[cls], metrics, want_aos
+            )
+    return {
+        "metrics": out["metrics"],
+        "curves": out["curves"],
+        "thresholds": out["thresholds"],
+        "num_valid_gt": out["num_valid_gt"],
+        "overlaps": ov_sets,
+        "compute_aos": bool(want_aos),
+    }
+
+
+def _check_options(height_convention, metrics, gt_annotations, predictions) -> None:
     if height_convention not in ("official", "prclibo"):
         raise ValueError(
             f"height_convention must be 'official' (height <= MIN_HEIGHT ignored) or 'prclibo' "
@@ -627,12 +666,10 @@ def evaluate_detailed(
         raise ShapeError(
             f"{len(gt_annotations)} ground-truth frames but {len(predictions)} prediction frames"
         )
-    classes = tuple(classes)
-    ov_sets = _resolve_overlaps(classes, overlaps)
-    if neighbours is None:
-        neighbours = DEFAULT_NEIGHBOURS
-    neigh = {k.lower(): tuple(n.lower() for n in v) for k, v in neighbours.items()}
 
+
+def _checked_frames(gt_annotations, predictions, frame_ids) -> tuple[list, list]:
+    """The frames as :class:`KittiObjects`, their field shapes checked."""
     gts, dts = [], []
     for i, (g, d) in enumerate(zip(gt_annotations, predictions, strict=True)):
         g = _as_objects(g, "ground-truth", i)
@@ -641,19 +678,29 @@ def evaluate_detailed(
         _check_shapes(d, "prediction", i, frame_ids)
         gts.append(g)
         dts.append(d)
-    if compute_aos is None:
-        compute_aos = False
-        for d in dts:
-            if len(d):
-                compute_aos = bool(d.alpha[0] != -10)
-                break
-    want_aos = compute_aos and "aos" in metrics
+    return gts, dts
 
-    gt = _flatten(gts)
-    dt = _flatten(dts)
-    _check_finite(gt, "ground-truth", frame_ids, need_score=False)
-    _check_finite(dt, "prediction", frame_ids, need_score=True)
-    cls_lower = [c.lower() for c in classes]
+
+def _predictions_have_alpha(dts) -> bool:
+    """Whether the first detection of the first non-empty frame has an alpha (not -10)."""
+    for d in dts:
+        if len(d):
+            return bool(d.alpha[0] != -10)
+    return False
+
+
+@dataclasses.dataclass
+class _Pairs:
+    """Same-frame (ground truth, detection) candidate pairs and their overlaps."""
+
+    pg: np.ndarray  # ground-truth index of each pair
+    pd: np.ndarray  # detection index of each pair
+    iou: dict  # metric -> (pairs,) IoU
+    sim: np.ndarray | None  # (pairs,) orientation similarity, None without AOS
+    dc_cover: np.ndarray  # (detections,) max 2D IoU with the frame's DontCare regions
+
+
+def _pair_tables(gt, dt, cls_lower, neigh, metrics, want_aos) -> _Pairs:
     relevant_gt_names = set(cls_lower) | {n for c in cls_lower for n in neigh.get(c, ())}
     gt_rel = np.isin(gt.name, list(relevant_gt_names)) & (gt.raw_name != "DontCare")
     dt_rel = np.isin(dt.name, cls_lower) | (dt.height < max(MIN_HEIGHT))
@@ -672,75 +719,64 @@ def evaluate_detailed(
         qd, qg = _frame_pairs(np.isin(dt.name, cls_lower), dt, dc_sel, gt)
         cover = _iou_2d_f64(dt.bbox[qd], gt.bbox[qg], 0)
         np.maximum.at(dc_cover, qd, cover)
+    return _Pairs(pg, pd, pair_iou, pair_sim, dc_cover)
 
-    gt_height = gt.height
-    dt_height = dt.height
-    results: dict[str, float] = {}
-    curves: dict[str, np.ndarray] = {}
-    thresholds_out: dict[str, np.ndarray] = {}
-    num_valid: dict[str, int] = {}
-    for cls in classes:
-        c = cls.lower()
-        valid_class = np.where(gt.name == c, 1, np.where(np.isin(gt.name, neigh.get(c, ())), 0, -1))
-        sets = ov_sets[cls]
-        for d, diff in enumerate(DIFFICULTIES):
-            if height_convention == "official":
-                too_small = gt_height <= MIN_HEIGHT[d]
-            else:
-                too_small = gt_height < MIN_HEIGHT[d]
-            ignore = (
-                (gt.occluded > MAX_OCCLUSION[d]) | (gt.truncated > MAX_TRUNCATION[d]) | too_small
+
+def _ignore_flags(gt, dt, c: str, valid_class, d: int, height_convention: str) -> tuple:
+    """int8 flags of the ground truth and the detections for class ``c`` at difficulty ``d``:
+    0 counted, 1 ignored (neighbouring class, too hard, too small), -1 other class."""
+    if height_convention == "official":
+        too_small = gt.height <= MIN_HEIGHT[d]
+    else:
+        too_small = gt.height < MIN_HEIGHT[d]
+    ignore = (gt.occluded > MAX_OCCLUSION[d]) | (gt.truncated > MAX_TRUNCATION[d]) | too_small
+    gt_ign = np.where(
+        (valid_class == 1) & ~ignore,
+        0,
+        np.where((valid_class == 0) | (valid_class == 1), 1, -1),
+    ).astype(np.int8)
+    det_ign = np.where(dt.height < MIN_HEIGHT[d], 1, np.where(dt.name == c, 0, -1)).astype(np.int8)
+    return gt_ign, det_ign
+
+
+def _curves_of(
+    out, key, pairs: _Pairs, gt_ign, det_ign, n_valid, score, sets, metrics, want_aos
+) -> None:
+    """Precision curves, thresholds and APs of one class and difficulty, for every requested
+    metric and overlap, written into ``out`` (``key``: ``"<Class>/{}/<difficulty>"``)."""
+    pg, pd = pairs.pg, pairs.pd
+    pair_ok = (gt_ign[pg] != -1) & (det_ign[pd] != -1)
+    for m, metric in enumerate(("bbox", "bev", "3d")):
+        with_aos = metric == "bbox" and want_aos
+        if metric not in metrics and not with_aos:
+            continue
+        for ov in dict.fromkeys(s[m] for s in sets):  # unique, in order
+            q = pair_ok & (pairs.iou[metric] > ov)
+            fp_cand = det_ign == 0
+            if metric == "bbox":
+                fp_cand = fp_cand & ~(pairs.dc_cover > ov)
+            curve = _eval_one(
+                pg[q],
+                pd[q],
+                pairs.iou[metric][q],
+                pairs.sim[q] if with_aos else None,
+                gt_ign,
+                det_ign,
+                score,
+                fp_cand,
+                n_valid,
             )
-            gt_ign = np.where(
-                (valid_class == 1) & ~ignore,
-                0,
-                np.where((valid_class == 0) | (valid_class == 1), 1, -1),
-            ).astype(np.int8)
-            n_valid = int(np.count_nonzero(gt_ign == 0))
-            num_valid[f"{cls}/{diff}"] = n_valid
-            det_ign = np.where(dt_height < MIN_HEIGHT[d], 1, np.where(dt.name == c, 0, -1)).astype(
-                np.int8
-            )
-            pair_ok = (gt_ign[pg] != -1) & (det_ign[pd] != -1)
-            for m, metric in enumerate(("bbox", "bev", "3d")):
-                with_aos = metric == "bbox" and want_aos
-                if metric not in metrics and not with_aos:
-                    continue
-                for ov in dict.fromkeys(s[m] for s in sets):  # unique, in order
-                    q = pair_ok & (pair_iou[metric] > ov)
-                    fp_cand = det_ign == 0
-                    if metric == "bbox":
-                        fp_cand = fp_cand & ~(dc_cover > ov)
-                    curve = _eval_one(
-                        pg[q],
-                        pd[q],
-                        pair_iou[metric][q],
-                        pair_sim[q] if with_aos else None,
-                        gt_ign,
-                        det_ign,
-                        dt.score,
-                        fp_cand,
-                        n_valid,
-                    )
-                    names = []
-                    if metric in metrics:
-                        names.append((metric, curve.precision))
-                    if with_aos:
-                        names.append(("aos", curve.aos))
-                    for name, prec in names:
-                        base = f"{cls}/{name}/{diff}"
-                        curves[f"{base}@{_ov_key(ov)}"] = prec
-                        thresholds_out[f"{base}@{_ov_key(ov)}"] = curve.thresholds
-                        results[f"{base}/AP11@{_ov_key(ov)}"] = _ap11(prec)
-                        results[f"{base}/AP40@{_ov_key(ov)}"] = _ap40(prec)
-    return {
-        "metrics": results,
-        "curves": curves,
-        "thresholds": thresholds_out,
-        "num_valid_gt": num_valid,
-        "overlaps": ov_sets,
-        "compute_aos": bool(want_aos),
-    }
+            names = []
+            if metric in metrics:
+                names.append((metric, curve.precision))
+            if with_aos:
+                names.append(("aos", curve.aos))
+            for name, prec in names:
+                base = key.format(name)
+                out["curves"][f"{base}@{_ov_key(ov)}"] = prec
+                out["thresholds"][f"{base}@{_ov_key(ov)}"] = curve.thresholds
+                out["metrics"][f"{base}/AP11@{_ov_key(ov)}"] = _ap11(prec)
+                out["metrics"][f"{base}/AP40@{_ov_key(ov)}"] = _ap40(prec)
 
 
 def evaluate(
