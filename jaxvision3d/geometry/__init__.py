@@ -7,25 +7,24 @@ maps points from the source frame into the target frame); metres, pixels and rad
 Modules: ``cameras`` (Pinhole, KannalaBrandt, MeiUnified), ``poses`` (SE(3) via jaxlie), ``warp``
 (reprojection, bilinear sampling, SSIM, photometric error), ``epipolar`` (fundamental matrices,
 dynamic-object masks), ``boxes3d`` (KITTI boxes), ``iou`` (2D, BEV, 3D IoU), ``ground`` (GAC
-ground-plane priors).
+ground-plane priors), ``host`` (their NumPy twins for data pipelines).
+
+The submodules are imported on first use (PEP 562), so that ``jaxvision3d.geometry.host`` can be
+used by the host-side data code without importing JAX.
 """
 
-from jaxvision3d.geometry import boxes3d, cameras, epipolar, ground, iou, poses, warp
-from jaxvision3d.geometry.cameras import (
-    KannalaBrandt,
-    MeiUnified,
-    Pinhole,
-    backproject,
-    pixel_grid,
-    project,
-    unproject,
-)
+import importlib
+
+_SUBMODULES = ("boxes3d", "cameras", "epipolar", "ground", "host", "iou", "poses", "warp")
+_FROM_CAMERAS = ("KannalaBrandt", "MeiUnified", "Pinhole", "backproject", "pixel_grid", "project")
+_FROM_CAMERAS += ("unproject",)
 
 __all__ = [
     "boxes3d",
     "cameras",
     "epipolar",
     "ground",
+    "host",
     "iou",
     "poses",
     "warp",
@@ -37,3 +36,15 @@ __all__ = [
     "backproject",
     "pixel_grid",
 ]
+
+
+def __getattr__(name: str):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    if name in _FROM_CAMERAS:
+        return getattr(importlib.import_module(f"{__name__}.cameras"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
