@@ -68,6 +68,7 @@ import cv2
 import numpy as np
 
 from jaxvision3d.errors import Jaxvision3dError, ShapeError
+from jaxvision3d.geometry import host
 
 __all__ = [
     "Compose",
@@ -148,21 +149,6 @@ def _valid_3d(boxes: np.ndarray) -> np.ndarray:
     return np.all(boxes[:, 3:6] > 0, axis=1) & (boxes[:, 2] > -999.0)
 
 
-def _corners(boxes: np.ndarray) -> np.ndarray:
-    """(N, 8, 3) corners of KITTI boxes, in the order of ``geometry.boxes3d.box_corners``."""
-    sl = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
-    sw = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
-    top = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0])
-    x, y, z, h, w, l, ry = (boxes[:, i : i + 1] for i in range(7))
-    ox, oz, oy = 0.5 * l * sl, 0.5 * w * sw, -h * top
-    c, s = np.cos(ry), np.sin(ry)
-    return np.stack([x + c * ox + s * oz, y + oy, z - s * ox + c * oz], axis=-1)
-
-
-# Corner index pairs of the 12 box edges (bottom face, top face, verticals).
-_EDGES = np.array([[0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3], [1, 2, 3, 0, 5, 6, 7, 4, 4, 5, 6, 7]]).T
-
-
 def project_boxes(
     P: np.ndarray,
     boxes_3d: np.ndarray,
@@ -173,7 +159,8 @@ def project_boxes(
     """Rectangles of projected 3D boxes, edges clipped at a near plane (NumPy).
 
     The host-side twin of :func:`jaxvision3d.geometry.boxes3d.project_box` (same clipping of
-    the 12 edges against ``w >= near``), used by the datasets (``is_reproject``) and transforms.
+    the 12 edges against ``w >= near``, :func:`jaxvision3d.geometry.host.clipped_box_rectangles`),
+    used by the datasets (``is_reproject``) and transforms.
 
     Args:
       P: (3, 4) projection matrix.
@@ -192,23 +179,9 @@ def project_boxes(
     ok_rows = _valid_3d(boxes)
     if n == 0:
         return out, np.zeros(0, bool)
-    hom = _corners(boxes) @ P[:, :3].T + P[:, 3]  # (N, 8, 3)
-    ha, hb = hom[:, _EDGES[:, 0]], hom[:, _EDGES[:, 1]]  # (N, 12, 3)
-    wa, wb = ha[..., 2], hb[..., 2]
-    in_a, in_b = wa >= near, wb >= near
-    crossing = in_a != in_b
-    t = np.where(crossing, (near - wa) / np.where(crossing, wb - wa, 1.0), 0.0)
-    hit = ha + t[..., None] * (hb - ha)
-    pa = np.where(in_a[..., None], ha, hit)
-    pb = np.where(in_b[..., None], hb, hit)
-    pts = np.concatenate([pa, pb], axis=1)  # (N, 24, 3)
-    keep = np.concatenate([in_a | in_b, in_a | in_b], axis=1)
-    w = np.where(keep, np.maximum(pts[..., 2], 0.5 * near), 1.0)
-    uv = pts[..., :2] / w[..., None]
-    lo = np.where(keep[..., None], uv, np.inf).min(axis=1)
-    hi = np.where(keep[..., None], uv, -np.inf).max(axis=1)
-    valid = keep.any(axis=1) & ok_rows
-    rect = np.concatenate([lo, hi], axis=1)
+    hom = host.box_corners(boxes) @ P[:, :3].T + P[:, 3]  # (N, 8, 3)
+    rect, in_front = host.clipped_box_rectangles(hom, near)
+    valid = in_front & ok_rows
     if image_size is not None:
         H, W = image_size
         rect = np.clip(rect, 0.0, np.array([W - 1.0, H - 1.0, W - 1.0, H - 1.0]))
@@ -221,7 +194,7 @@ def boxes_in_front(P: np.ndarray, boxes_3d: np.ndarray, *, near: float = 0.1) ->
     boxes = _check_array(boxes_3d, 7, "boxes_3d")
     if boxes.shape[0] == 0:
         return np.zeros(0, bool)
-    w = _corners(boxes) @ P[2, :3] + P[2, 3]
+    w = host.box_corners(boxes) @ P[2, :3] + P[2, 3]
     return _valid_3d(boxes) & np.all(w >= near, axis=1)
 
 

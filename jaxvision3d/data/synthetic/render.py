@@ -38,6 +38,7 @@ from jaxvision3d.data.synthetic import scene as sc
 from jaxvision3d.data.synthetic.noise import NoiseTexture
 from jaxvision3d.data.synthetic.rig import CameraRig
 from jaxvision3d.errors import Jaxvision3dError
+from jaxvision3d.geometry import host
 
 __all__ = ["View", "render_view", "camera_pose", "box_rectangles"]
 
@@ -194,73 +195,24 @@ def camera_pose(T_world_left: np.ndarray, rig: CameraRig, camera: int) -> np.nda
 # =====================================================================================
 # Box rectangles
 # =====================================================================================
-_EDGES = np.array(
-    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]]
-)
-_SIGNS = np.array(
-    [
-        [1, 1, 1],
-        [-1, 1, 1],
-        [-1, 1, -1],
-        [1, 1, -1],
-        [1, -1, 1],
-        [-1, -1, 1],
-        [-1, -1, -1],
-        [1, -1, -1],
-    ],
-    dtype=np.float64,
-)
-
-
-def _corners(center: np.ndarray, half: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """``(P, 8, 3)`` corners of oriented boxes."""
-    local = _SIGNS[None] * half[:, None, :]
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    x = c * local[..., 0] + s * local[..., 2]
-    z = -s * local[..., 0] + c * local[..., 2]
-    return np.stack([x, local[..., 1], z], -1) + center[:, None, :]
+#: ``(P, 8, 3)`` corners of oriented boxes from centres, half extents and yaws (corners ``i``
+#: and ``i + 4`` are joined by an edge, as are 0-1-2-3 and 4-5-6-7).
+_corners = host.centred_box_corners
 
 
 def box_rectangles(corners: np.ndarray, K: np.ndarray, *, near: float = 0.1) -> tuple:
     """Image rectangles of boxes given by their corners, clipped at the plane ``z = near``.
 
     Args:
-      corners: ``(P, 8, 3)`` box corners in the camera frame (order of ``_SIGNS``: corners
-        ``i`` and ``i + 4`` are joined by an edge, as are 0-1-2-3 and 4-5-6-7).
+      corners: ``(P, 8, 3)`` box corners in the camera frame (order of :func:`_corners`).
       K: ``(3, 3)`` intrinsics (pinhole).
       near: metres.
 
     Returns:
       ``(rect (P, 4) [u1, v1, u2, v2] float64, valid (P,))``; invalid where the whole box is
-      behind the near plane.
+      behind the near plane (:func:`jaxvision3d.geometry.host.clipped_box_rectangles`).
     """
-    a = corners[:, _EDGES[:, 0]]
-    b = corners[:, _EDGES[:, 1]]
-    za, zb = a[..., 2], b[..., 2]
-    ina, inb = za >= near, zb >= near
-    cross = ina != inb
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tt = np.where(cross, (near - za) / np.where(cross, zb - za, 1.0), 0.0)
-    hit = a + tt[..., None] * (b - a)
-    pa = np.where(ina[..., None], a, hit)
-    pb = np.where(inb[..., None], b, hit)
-    pts = np.concatenate([pa, pb], axis=1)
-    keep = np.concatenate([ina | inb, ina | inb], axis=1)
-    z = np.where(keep, np.maximum(pts[..., 2], 0.5 * near), 1.0)
-    u = K[0, 0] * pts[..., 0] / z + K[0, 1] * pts[..., 1] / z + K[0, 2]
-    v = K[1, 1] * pts[..., 1] / z + K[1, 2]
-    big = 1e30
-    rect = np.stack(
-        [
-            np.where(keep, u, big).min(1),
-            np.where(keep, v, big).min(1),
-            np.where(keep, u, -big).max(1),
-            np.where(keep, v, -big).max(1),
-        ],
-        -1,
-    )
-    valid = keep.any(1)
-    return np.where(valid[:, None], rect, 0.0), valid
+    return host.clipped_box_rectangles(corners, near, K=K)
 
 
 def _windows(rect, valid, H, W):
