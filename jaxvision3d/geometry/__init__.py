@@ -17,7 +17,8 @@ The everyday functions are exported flat, in the dm_pix style::
     pixels, valid = g.project(cam, points_cam)
     overlaps = g.iou_3d(boxes_a, boxes_b)
 
-Module-specific or rarely used names stay in their modules (``g.poses.relative_pose``,
+The public names of ``cameras``, ``warp``, ``boxes3d`` and ``iou`` are exported flat; those of
+``poses``, ``epipolar`` and ``ground`` stay in their modules (``g.poses.relative_pose``,
 ``g.epipolar.dynamic_mask``, ``g.ground.virtual_disparity``). Submodules are imported on first
 use (PEP 562), so that ``jaxvision3d.geometry.host`` serves host-side data code (the synthetic
 writers' worker processes, for one) without importing JAX.
@@ -26,66 +27,31 @@ writers' worker processes, for one) without importing JAX.
 import importlib
 
 _SUBMODULES = ("boxes3d", "cameras", "epipolar", "ground", "host", "iou", "poses", "warp")
+#: Submodules whose whole public API (their ``__all__``) is also exported flat.
+_FLAT = ("cameras", "warp", "boxes3d", "iou")
 
-#: Flat names and the submodule each comes from.
-_EXPORTS = {
-    **dict.fromkeys(
-        (
-            "Camera",
-            "KannalaBrandt",
-            "MeiUnified",
-            "Pinhole",
-            "backproject",
-            "camera_from_dict",
-            "in_image",
-            "kannala_brandt_from_mei",
-            "pixel_grid",
-            "project",
-            "read_kitti360_yaml",
-            "unproject",
-        ),
-        "cameras",
-    ),
-    **dict.fromkeys(
-        (
-            "bilinear_sample",
-            "depth_to_points",
-            "photometric_error",
-            "reproject",
-            "ssim",
-            "warp_image",
-        ),
-        "warp",
-    ),
-    **dict.fromkeys(
-        (
-            "BOX_EDGES",
-            "alpha_to_ry",
-            "bev_corners",
-            "box_center",
-            "box_corners",
-            "project_box",
-            "project_points",
-            "ry_to_alpha",
-            "wrap_angle",
-        ),
-        "boxes3d",
-    ),
-    **dict.fromkeys(("bev_iou", "iou_2d", "iou_3d"), "iou"),
-}
 
-__all__ = [*_SUBMODULES, *_EXPORTS]
+def _flat_names() -> dict[str, str]:
+    """``{name: submodule}`` of the flat API (imports the flat submodules)."""
+    names: dict[str, str] = {}
+    for sub in _FLAT:
+        for name in importlib.import_module(f"{__name__}.{sub}").__all__:
+            names.setdefault(name, sub)
+    return names
 
 
 def __getattr__(name: str):
     if name in _SUBMODULES:
         return importlib.import_module(f"{__name__}.{name}")
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-        globals()[name] = value  # cache: later lookups skip __getattr__
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    if name == "__all__":
+        value = [*_SUBMODULES, *_flat_names()]
+    elif not name.startswith("_") and name in (flat := _flat_names()):
+        value = getattr(importlib.import_module(f"{__name__}.{flat[name]}"), name)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value  # cache: later lookups skip __getattr__
+    return value
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    return sorted(set(globals()) | set(_SUBMODULES) | set(_flat_names()))

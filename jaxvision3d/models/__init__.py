@@ -12,28 +12,5 @@ a system (targets, losses, decoding) lives in its task module (`jaxvision3d.gac`
 from jaxvision3d.models import fsnet_depth, gac_detector, ground_aware, resnet
 from jaxvision3d.models.fsnet_depth import FSNetDepth
 from jaxvision3d.models.gac_detector import GACDetector
-from jaxvision3d.models.resnet import (
-    ResNet,
-    ResNet18,
-    ResNet34,
-    ResNet50,
-    ResNet101,
-    ResNetTiny,
-    ResNetTinyBottleneck,
-)
 
-__all__ = [
-    "fsnet_depth",
-    "gac_detector",
-    "ground_aware",
-    "resnet",
-    "FSNetDepth",
-    "GACDetector",
-    "ResNet",
-    "ResNet18",
-    "ResNet34",
-    "ResNet50",
-    "ResNet101",
-    "ResNetTiny",
-    "ResNetTinyBottleneck",
-]
+__all__ = ["fsnet_depth", "gac_detector", "ground_aware", "resnet", "FSNetDepth", "GACDetector"]

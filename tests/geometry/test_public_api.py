@@ -13,9 +13,17 @@ from jaxvision3d import geometry
 @pytest.mark.parametrize("name", geometry.__all__)
 def test_every_exported_geometry_name_resolves(name):
     value = getattr(geometry, name)
-    if name in geometry._EXPORTS:
-        module = importlib.import_module(f"jaxvision3d.geometry.{geometry._EXPORTS[name]}")
+    flat = geometry._flat_names()
+    if name in flat:
+        module = importlib.import_module(f"jaxvision3d.geometry.{flat[name]}")
         assert value is getattr(module, name)
+
+
+def test_flat_api_covers_the_everyday_functions():
+    for name in ("Pinhole", "MeiUnified", "project", "unproject", "backproject", "ssim"):
+        assert name in geometry.__all__
+    for name in ("warp_image", "photometric_error", "iou_3d", "bev_iou", "box_corners"):
+        assert name in geometry.__all__
 
 
 def test_unknown_name_is_an_attribute_error():
