@@ -90,12 +90,30 @@ class StepBatches:
         return self.convert(batch)
 
 
+#: Config fields a run may change when it resumes: they do not alter what was trained so far.
+RESUME_IGNORE = (
+    "eval",
+    "stage",
+    "resume",
+    "train.num_steps",
+    "train.teacher_steps",
+    "train.student_steps",
+    "train.epochs",
+    "train.ckpt_every",
+    "train.log_every",
+    "data.num_workers",
+    "data.cache_dir",
+)
+
+
 def fit_on_loader(cfg, state, step_fn, loader, *, convert, num_steps: int, key, workdir):
     """:func:`jaxvision3d.train.loop.fit` over a ``Loader`` with the experiments' conventions.
 
     Batches come from :class:`StepBatches` (``convert`` applied), each checkpoint records the
     loader position and the config, and the cadence comes from ``cfg.train.ckpt_every`` /
-    ``log_every``; the run stops after 50 consecutive non-finite steps.
+    ``log_every``; the run stops after 50 consecutive non-finite steps. Resuming with a config
+    that differs from the checkpoint's outside `RESUME_IGNORE` is a
+    :class:`~jaxvision3d.errors.ResumeError` unless ``cfg.resume == "force"``.
     """
     n = len(loader)
     return loop.fit(
@@ -111,6 +129,8 @@ def fit_on_loader(cfg, state, step_fn, loader, *, convert, num_steps: int, key, 
         examples_per_step=cfg.data.batch_size,
         extra_fn=lambda step: {"loader": {"epoch": step // n, "batch": step % n}},
         max_consecutive_nonfinite=50,
+        resume_ignore=RESUME_IGNORE,
+        force_resume=cfg.get("resume", "") == "force",
     )
 
 

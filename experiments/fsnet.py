@@ -92,6 +92,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.preset = "demo"
     c.stage = "all"
     c.seed = 0
+    # "force": resume although the overrides differ from the checkpoint's config (recorded in
+    # resume_history.jsonl); by default that is an error naming the differing keys.
+    c.resume = ""
 
     c.data = ml_collections.ConfigDict()
     c.data.kind = "synthetic"  # or "kitti_odometry", "kitti_raw", "kitti360"

@@ -59,6 +59,9 @@ def base_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.preset = "demo"
     c.seed = 0
+    # "force": resume although the overrides differ from the checkpoint's config (recorded in
+    # resume_history.jsonl); by default that is an error naming the differing keys.
+    c.resume = ""
 
     c.data = ml_collections.ConfigDict()
     c.data.kind = "synthetic"  # or "kitti"

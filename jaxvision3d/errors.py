@@ -46,3 +46,17 @@ class CalibrationError(FileFormatError):
 
 class LabelError(FileFormatError):
     """A label / annotation / result file is malformed."""
+
+
+class ResumeError(Jaxvision3dError):
+    """A run cannot resume from its workdir: the checkpoint was written with another config or
+    does not fit the model.
+
+    Attributes:
+      changed: ``{dotted key: (saved value, requested value)}`` of the differing config fields
+        (empty when the checkpoint itself does not fit).
+    """
+
+    def __init__(self, message: str, *, changed: dict | None = None):
+        self.changed = dict(changed or {})
+        super().__init__(message)

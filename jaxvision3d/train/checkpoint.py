@@ -24,6 +24,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jaxvision3d.errors import ResumeError
+
 __all__ = ["CheckpointManager"]
 
 
@@ -122,15 +124,31 @@ class CheckpointManager:
         """
         self._manager.wait_until_finished()
         target = jax.tree.map(_abstract_leaf, flax.serialization.to_state_dict(abstract_state))
-        restored = self._manager.restore(
-            int(step),
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(target), extra=ocp.args.JsonRestore()
-            ),
-        )
+        try:
+            restored = self._manager.restore(
+                int(step),
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(target), extra=ocp.args.JsonRestore()
+                ),
+            )
+        except (ValueError, KeyError, TypeError) as e:  # orbax: structure / shape mismatch
+            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+            raise ResumeError(
+                f"checkpoint {self.directory / str(step)} does not fit this run's state "
+                f"(another model or config wrote it): {first}"
+            ) from None
         state = flax.serialization.from_state_dict(abstract_state, restored["state"])
         extra = restored["extra"] if restored["extra"] is not None else {}
         return state, dict(extra)
+
+    def restore_extra(self, step: int) -> dict:
+        """The JSON ``extra`` of checkpoint ``step`` alone (no arrays are read)."""
+        self._manager.wait_until_finished()
+        restored = self._manager.restore(
+            int(step), args=ocp.args.Composite(extra=ocp.args.JsonRestore())
+        )
+        extra = restored["extra"] if restored["extra"] is not None else {}
+        return dict(extra)
 
     def restore_latest(self, abstract_state: Any) -> tuple[Any, dict] | None:
         """:meth:`restore` of the latest step, or None when there is no checkpoint."""

@@ -26,6 +26,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxvision3d.io import atomic_write_text
+
 __all__ = [
     "MetricWriter",
     "ProgressBar",
@@ -112,6 +114,23 @@ class MetricWriter:
     @property
     def jsonl_path(self) -> pathlib.Path:
         return self.workdir / "metrics.jsonl"
+
+    def truncate_after(self, step: int) -> int:
+        """Drops the ``metrics.jsonl`` records of steps after ``step``; returns how many.
+
+        A run killed after its last checkpoint logged steps it will train again when it
+        resumes from that checkpoint; dropping them keeps one record per step.
+        """
+        if not self.is_writer or not self.jsonl_path.is_file():
+            return 0
+        lines = self.jsonl_path.read_text().splitlines(keepends=True)
+        keep = [ln for ln in lines if ln.strip() and json.loads(ln).get("step", 0) <= step]
+        dropped = sum(1 for ln in lines if ln.strip()) - len(keep)
+        if dropped:
+            self._jsonl.close()
+            atomic_write_text(self.jsonl_path, "".join(keep))
+            self._jsonl = open(self.jsonl_path, "a")  # noqa: SIM115
+        return dropped
 
     def write(self, step: int, metrics: Mapping[str, Any]) -> dict[str, float | int]:
         """Log ``metrics`` (device or host scalars) at ``step``; returns them as host numbers."""

@@ -9,15 +9,17 @@ function of the step so that an interrupted and resumed run equals an uninterrup
 
 from __future__ import annotations
 
+import json
 import pathlib
-from collections.abc import Callable, Mapping
+import time
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from jaxvision3d.errors import Jaxvision3dError
+from jaxvision3d.errors import Jaxvision3dError, ResumeError
 from jaxvision3d.train.checkpoint import CheckpointManager
 from jaxvision3d.train.logging import MetricWriter, ProgressBar, to_host, write_config
 from jaxvision3d.train.optimizers import all_finite, select_tree
@@ -129,6 +131,8 @@ def fit(
     examples_per_step: int | None = None,
     progress: bool = True,
     tensorboard: bool = True,
+    resume_ignore: Sequence[str] = (),
+    force_resume: bool = False,
 ) -> TrainState:
     """Run ``train_step`` until ``state.step == num_steps``, resuming from the workdir.
 
@@ -154,15 +158,32 @@ def fit(
       examples_per_step: global batch size, for the progress bar's throughput.
       progress: show a tqdm bar.
       tensorboard: write TensorBoard event files.
+      resume_ignore: dotted config keys (or key prefixes, ``"eval"`` for the whole section)
+        that may change when a run resumes without changing what was trained (evaluation
+        settings, the step budget, the logging cadence).
+      force_resume: resume although the config differs from the checkpoint's; the difference
+        is appended to ``<workdir>/resume_history.jsonl``.
 
     Returns:
       The final state (the last checkpoint holds the same).
+
+    Raises:
+      ResumeError: the latest checkpoint was written with another config (fields outside
+        ``resume_ignore``) and ``force_resume`` is off, or it does not fit ``state``.
     """
     ckpt = writer = None
     if workdir is not None:
         workdir = pathlib.Path(workdir)
         ckpt = CheckpointManager(workdir / "ckpt", max_to_keep=max_to_keep)
-        restored = ckpt.restore_latest(state)
+        try:
+            if config is not None and ckpt.latest_step() is not None:
+                _check_resume_config(
+                    workdir, ckpt, config, ignore=resume_ignore, force=force_resume
+                )
+            restored = ckpt.restore_latest(state)
+        except BaseException:
+            ckpt.close()
+            raise
         if restored is not None:
             state, extra = restored
             if on_restore is not None:
@@ -178,6 +199,8 @@ def fit(
         return out
 
     start = int(jax.device_get(state.step))
+    if writer is not None:
+        writer.truncate_after(start)  # steps logged after the last checkpoint are retrained
     bar = ProgressBar(
         num_steps,
         initial=start,
@@ -210,3 +233,60 @@ def fit(
         if writer is not None:
             writer.close()
     return state
+
+
+def config_differences(
+    saved: Mapping[str, Any], requested: Mapping[str, Any], *, ignore: Sequence[str] = ()
+) -> dict[str, tuple[Any, Any]]:
+    """``{dotted key: (saved, requested)}`` of the leaves that differ between two config dicts.
+
+    Both are compared as JSON (tuples and lists alike); a key present on one side only differs
+    (its missing value is reported as ``"<absent>"``). Keys equal to or below an entry of
+    ``ignore`` are skipped.
+    """
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, Mapping):
+                out.update(flat(v, key + "."))
+            else:
+                out[key] = v
+        return out
+
+    a = flat(json.loads(json.dumps(saved, default=str)))
+    b = flat(json.loads(json.dumps(requested, default=str)))
+
+    def ignored(key):
+        return any(key == i or key.startswith(i + ".") for i in ignore)
+
+    absent = "<absent>"
+    return {
+        k: (a.get(k, absent), b.get(k, absent))
+        for k in sorted(set(a) | set(b))
+        if not ignored(k) and a.get(k, absent) != b.get(k, absent)
+    }
+
+
+def _check_resume_config(workdir, ckpt, config, *, ignore, force) -> None:
+    step = ckpt.latest_step()
+    saved = ckpt.restore_extra(step).get("config")
+    if saved is None:
+        return
+    requested = config.to_dict() if hasattr(config, "to_dict") else dict(config)
+    changed = config_differences(saved, requested, ignore=ignore)
+    if not changed:
+        return
+    listing = "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in changed.items())
+    if not force:
+        raise ResumeError(
+            f"{workdir}: the checkpoint at step {step} was trained with another config "
+            f"({listing}). Use a new --workdir, undo the overrides, or resume deliberately "
+            "with --config.resume=force (recorded in resume_history.jsonl)",
+            changed=changed,
+        )
+    record = {"step": int(step), "time": time.time(), "changed": changed}
+    if jax.process_index() == 0:
+        with open(pathlib.Path(workdir) / "resume_history.jsonl", "a") as f:
+            f.write(json.dumps(record, default=str) + "\n")
