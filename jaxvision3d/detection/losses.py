@@ -27,6 +27,7 @@ from collections.abc import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 
+from jaxvision3d._checks import as_float as _as_float
 from jaxvision3d.detection.coding import TARGET_NAMES
 from jaxvision3d.errors import ShapeError
 
@@ -43,13 +44,6 @@ __all__ = [
 REG_TERM_NAMES: tuple[str, ...] = (*TARGET_NAMES, "facing")
 #: GAC per-term regression weights (YOLOStereo3D uses 12 for z).
 REG_WEIGHTS: tuple[float, ...] = (1, 1, 1, 1, 1, 1, 3, 1, 1, 0.5, 0.5, 0.5, 1)
-
-
-def _as_float(x) -> jax.Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.float32)
-    return x
 
 
 def sigmoid_focal_loss(

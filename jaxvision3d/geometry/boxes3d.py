@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxvision3d._checks import as_float as _as_float
+from jaxvision3d._checks import check_P
 from jaxvision3d.errors import CameraParameterError, ShapeError
 
 __all__ = [
@@ -59,13 +61,6 @@ BOX_EDGES = np.array(
 _HIGHEST = jax.lax.Precision.HIGHEST
 
 
-def _as_float(x) -> jax.Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.float32)
-    return x
-
-
 def _check_box(box, name: str = "box") -> jax.Array:
     box = _as_float(box)
     if box.ndim < 1 or box.shape[-1] != 7:
@@ -73,13 +68,6 @@ def _check_box(box, name: str = "box") -> jax.Array:
             f"{name} must have shape (..., 7) = [x, y, z, h, w, l, ry], got {tuple(box.shape)}"
         )
     return box
-
-
-def _check_P(P) -> jax.Array:
-    P = _as_float(P)
-    if P.shape != (3, 4):
-        raise ShapeError(f"P must be a (3, 4) projection matrix, got shape {tuple(P.shape)}")
-    return P
 
 
 def _check_positive(value, name: str) -> None:
@@ -264,7 +252,7 @@ def project_points(P, points) -> tuple[jax.Array, jax.Array]:
       is in front of the camera when ``z > 0``; where ``|z| < 1e-6`` the division uses ``1e-6``
       instead, so ``uv`` is always finite (and meaningless there: mask with ``z``).
     """
-    P = _check_P(P)
+    P = check_P(P)
     points = _as_float(points)
     if points.ndim < 1 or points.shape[-1] != 3:
         raise ShapeError(f"points must have shape (..., 3), got {tuple(points.shape)}")
@@ -309,7 +297,7 @@ def project_box(
       ``(box2d, valid)``: ``box2d`` ``(..., 4)`` = ``[x1, y1, x2, y2]`` pixels, all zeros where
       invalid; ``valid`` ``(...)`` bool, False when the whole box lies behind the near plane.
     """
-    P = _check_P(P)
+    P = check_P(P)
     box = _check_box(box)
     _check_positive(near, "near")
     corners = box_corners(box)  # (..., 8, 3)

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxvision3d._checks import as_float as _as_float
 from jaxvision3d.errors import CameraParameterError, Jaxvision3dError
 
 __all__ = [
@@ -31,13 +32,6 @@ __all__ = [
 ]
 
 _HORIZON_EPS = 1e-6  # rows within this many pixels of the horizon count as "no ground"
-
-
-def _as_float(x) -> jax.Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.float32)
-    return x
 
 
 def _concrete(value):
