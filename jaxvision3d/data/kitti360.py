@@ -59,6 +59,7 @@ from jaxvision3d.data.kitti_raw import RawCameraCalib, read_timestamps
 from jaxvision3d.data.sequence import PosedSequence, check_frame_offsets, read_image
 from jaxvision3d.errors import CalibrationError, FileFormatError, LabelError
 from jaxvision3d.geometry.cameras import MeiUnified, Pinhole, read_kitti360_yaml
+from jaxvision3d.geometry.host import is_rotation, rotation_error
 
 __all__ = [
     "FISHEYE_CAMERAS",
@@ -104,9 +105,8 @@ def _rigid(values: Sequence[float], what: str, path, line, error) -> np.ndarray:
     T = np.eye(4)
     T[:3] = np.asarray(values, dtype=np.float64).reshape(3, 4)
     R = T[:3, :3]
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    det = np.linalg.det(R)
-    if err > _ROTATION_TOL or abs(det - 1.0) > _ROTATION_TOL:
+    if not is_rotation(R, _ROTATION_TOL):  # NaN is not a rotation
+        err, det = rotation_error(R)
         raise error(
             f"{what}: rotation block is not a rotation (|R^T R - I| = {err:.2e}, det = {det:.4f})",
             path=path,

@@ -55,6 +55,7 @@ from jaxvision3d.data.sequence import (
     static_frames,
 )
 from jaxvision3d.errors import CalibrationError, FileFormatError, LabelError
+from jaxvision3d.geometry.host import is_rotation, rotation_error
 
 __all__ = [
     "KittiOdometrySequence",
@@ -186,18 +187,20 @@ def read_poses(path: str | os.PathLike) -> np.ndarray:
             )
         T = np.eye(4)
         T[:3] = values.reshape(3, 4)
-        R = T[:3, :3]
-        ortho = np.abs(R.T @ R - np.eye(3)).max()
-        det = np.linalg.det(R)
-        if ortho > _ORTHONORMAL_TOL or abs(det - 1.0) > _ORTHONORMAL_TOL:
-            raise LabelError(
-                f"pose: rotation block is not a rotation "
-                f"(|R^T R - I| = {ortho:.2e}, det = {det:.4f})",
-                path=str(path),
-                line=line_no,
-            )
+        _check_pose_rotation(T[:3, :3], path, line_no)
         rows.append(T)
     return np.stack(rows)
+
+
+def _check_pose_rotation(R: np.ndarray, path: pathlib.Path, line_no: int) -> None:
+    """Raises `LabelError` (naming the line) unless ``R`` is a rotation; NaN is not one."""
+    if not is_rotation(R, _ORTHONORMAL_TOL):
+        ortho, det = rotation_error(R)
+        raise LabelError(
+            f"pose: rotation block is not a rotation (|R^T R - I| = {ortho:.2e}, det = {det:.4f})",
+            path=str(path),
+            line=line_no,
+        )
 
 
 def read_times(path: str | os.PathLike) -> np.ndarray:

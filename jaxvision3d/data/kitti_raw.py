@@ -91,6 +91,7 @@ from jaxvision3d.data.sequence import (
 )
 from jaxvision3d.errors import CalibrationError, FileFormatError
 from jaxvision3d.geometry.cameras import Pinhole
+from jaxvision3d.geometry.host import is_rotation, rotation_error
 
 __all__ = [
     "EARTH_RADIUS",
@@ -233,9 +234,8 @@ def parse_calib_text(text: str, *, path: PathLike | None = None) -> dict[str, np
 
 
 def _check_rotation(R: np.ndarray, what: str, path, tol: float = 1e-3) -> None:
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    det = np.linalg.det(R)
-    if err > tol or abs(det - 1.0) > tol:
+    if not is_rotation(R, tol):  # NaN is not a rotation
+        err, det = rotation_error(R)
         raise CalibrationError(
             f"{what} is not a rotation (|R^T R - I| = {err:.2e}, det = {det:.4f})", path=path
         )

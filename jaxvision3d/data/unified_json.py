@@ -87,6 +87,7 @@ import numpy as np
 
 from jaxvision3d.errors import CameraParameterError, FileFormatError, LabelError
 from jaxvision3d.geometry.cameras import Camera, KannalaBrandt, MeiUnified, Pinhole
+from jaxvision3d.geometry.host import is_rotation, rotation_error
 
 __all__ = [
     "FORMAT",
@@ -653,8 +654,8 @@ def _pose(ctx: _Ctx, v, where: str) -> np.ndarray:
     if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6:
         ctx.fail(where, f"last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     R = T[:3, :3]
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > 1e-3 or abs(np.linalg.det(R) - 1.0) > 1e-3:
+    if not is_rotation(R, 1e-3):  # NaN is not a rotation
+        err, _ = rotation_error(R)
         ctx.fail(where, f"rotation block is not a rotation (|R^T R - I| = {err:.2e})")
     return T
 

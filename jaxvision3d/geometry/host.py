@@ -175,10 +175,15 @@ def rigid_inverse(T) -> np.ndarray:
 
 
 def rotation_error(R) -> tuple[np.ndarray, np.ndarray]:
-    """``(max |R^T R - I|, det R)`` of rotation blocks ``(..., 3, 3)`` (each ``(...)``)."""
+    """``(max |R^T R - I|, det R)`` of rotation blocks ``(..., 3, 3)`` (each ``(...)``).
+
+    A block with a NaN gives NaN for both, silently (no ``RuntimeWarning``).
+    """
     R = np.asarray(R, np.float64)
     ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1))
-    return ortho, np.linalg.det(R)
+    with np.errstate(invalid="ignore"):
+        det = np.linalg.det(R)
+    return ortho, det
 
 
 def is_rotation(R, tol: float = 1e-3) -> np.ndarray:

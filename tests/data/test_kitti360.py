@@ -405,3 +405,13 @@ def test_drive_mask_and_image_size_check(real_layout, tmp_path):
     cv2.imwrite(str(tmp_path / "small.png"), mask[:100])
     with pytest.raises(FileFormatError, match="expected 1400x1400"):
         kitti360.Kitti360Drive(root, DRIVE, mask_path=tmp_path / "small.png")
+
+
+def test_nan_rotation_is_not_a_rotation(tmp_path):
+    # The parser rejects non-finite values first; the check itself must not let NaN through.
+    p = tmp_path / "poses.txt"
+    values = _rigid(np.eye(3), [1, 2, 3])[:3].reshape(-1)
+    values[5] = np.nan
+    with pytest.raises(LabelError, match="not a rotation") as e:
+        kitti360._rigid(values, "frame 4", str(p), 1, LabelError)
+    assert e.value.path == str(p) and e.value.line == 1

@@ -231,3 +231,13 @@ def test_frame_names():
     assert [ko.frame_name(o) for o in (-1, 1, 2, -3)] == ["prev", "next", "+2", "-3"]
     with pytest.raises(ValueError):
         ko.frame_name(0)
+
+
+def test_nan_rotation_is_not_a_rotation(tmp_path):
+    # The parser rejects non-finite values first; the check itself must not let NaN through.
+    path = tmp_path / "poses" / "02.txt"
+    R = np.eye(3)
+    R[1, 2] = np.nan
+    with pytest.raises(LabelError, match="not a rotation") as info:
+        ko._check_pose_rotation(R, path, 4)
+    assert info.value.path == str(path) and info.value.line == 4

@@ -525,3 +525,13 @@ def test_oxts_valid_line_roundtrip():
     assert e.value.line == 2 and e.value.path == "x.txt"
     with pytest.raises(FileFormatError, match="navstat must be an integer"):
         kitti_raw.parse_oxts_text(" ".join(_TOKENS[:25] + ["4.5"] + _TOKENS[26:]))
+
+
+def test_nan_rotation_is_not_a_rotation(tmp_path):
+    # The parser rejects non-finite values first; the check itself must not let NaN through.
+    p = tmp_path / "calib_imu_to_velo.txt"
+    R = np.eye(3)
+    R[0, 1] = np.nan
+    with pytest.raises(CalibrationError, match="R is not a rotation") as e:
+        kitti_raw._check_rotation(R, "R", str(p))
+    assert e.value.path == str(p)

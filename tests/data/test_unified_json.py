@@ -514,3 +514,13 @@ def test_lidar_boxes_to_camera_conventions():
     # bottom centre: LiDAR z = -1.5 -> camera y = 1.5 + 0.5; dims h, w, l; heading along cam -x.
     np.testing.assert_allclose(cam[:6], [0.0, 2.0, 10.0, 1.6, 1.8, 4.0], atol=1e-12)
     assert abs(_wrap(cam[6] - math.pi)) < 1e-12
+
+
+def test_nan_rotation_is_rejected(tmp_path):
+    # A NaN in a pose's rotation (reachable only from Python: JSON parsing rejects NaN) fails the
+    # number check before the rotation check, with the typed error naming file and JSON path.
+    p = tmp_path / "data.json"
+    T = [[1.0, 0.0, 0.0, 0.0], [0.0, math.nan, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0, 0, 0, 1.0]]
+    with pytest.raises(uj.UnifiedJsonError, match="4x4 matrix") as e:
+        uj._pose(uj._Ctx(str(p)), T, "frames[0].T_world_cam")
+    assert e.value.path == str(p) and e.value.json_path == "frames[0].T_world_cam"
