@@ -30,6 +30,7 @@ from jaxvision3d.detection.coding import ORIENTATIONS, _check_orientation, _chec
 from jaxvision3d.detection.grid import DEFAULT_RATIOS, DEFAULT_SCALES, anchor_bins
 from jaxvision3d.errors import FileFormatError, Jaxvision3dError, ShapeError
 from jaxvision3d.geometry import ground
+from jaxvision3d.geometry.host import iou_2d_pairs
 from jaxvision3d.io import atomic_savez
 
 PathLike = str | os.PathLike
@@ -166,6 +167,53 @@ def compute_anchor_priors(
       The `AnchorPriors`.
     """
     _check_orientation(orientation)
+    anchors, boxes, z, alpha, classes, masks, dims = _checked_inputs(
+        anchors, gt_boxes_2d, gt_z, gt_alpha, gt_classes, masks, gt_dims, num_classes
+    )
+    if chunk_size < 1:
+        raise Jaxvision3dError(f"chunk_size must be >= 1, got {chunk_size!r}")
+
+    ratios, scales = tuple(float(r) for r in ratios), tuple(float(s) for s in scales)
+    si, ri = anchor_bins(anchors, base_size=base_size, ratios=ratios, scales=scales)
+    bin_of_anchor = si * len(ratios) + ri  # (N,) row-major (scale, ratio)
+    counts, sums, squares = _accumulate_bins(
+        anchors,
+        boxes,
+        _pair_values(z, alpha, orientation),
+        classes,
+        masks,
+        bin_of_anchor,
+        num_classes=num_classes,
+        num_bins=len(scales) * len(ratios),
+        fg_iou=fg_iou,
+        chunk_size=chunk_size,
+    )
+    mean, std = _bin_statistics(sums, squares, counts, min_samples=min_samples, min_std=min_std)
+    num_objects, dim_mean, dim_std = _dims_statistics(
+        dims, classes, masks, num_classes, min_std=min_std
+    )
+
+    shape = (num_classes, len(scales), len(ratios))
+    mean = np.concatenate(
+        [mean.reshape(shape + (3,)), np.broadcast_to(dim_mean[:, None, None], shape + (3,))], -1
+    )
+    std = np.concatenate(
+        [std.reshape(shape + (3,)), np.broadcast_to(dim_std[:, None, None], shape + (3,))], -1
+    )
+    return AnchorPriors(
+        mean=mean,
+        std=std,
+        count=counts.reshape(shape),
+        num_objects=num_objects,
+        orientation=orientation,
+        base_size=float(base_size),
+        ratios=ratios,
+        scales=scales,
+    )
+
+
+def _checked_inputs(anchors, gt_boxes_2d, gt_z, gt_alpha, gt_classes, masks, gt_dims, num_classes):
+    """`compute_anchor_priors`' inputs as NumPy arrays (anchors and boxes float32), checked."""
     anchors = np.asarray(anchors, np.float32)
     boxes = np.asarray(gt_boxes_2d, np.float32)
     z = np.asarray(gt_z, np.float64)
@@ -192,34 +240,45 @@ def compute_anchor_priors(
             f"gt_classes[{f}, {g}] = {classes[f, g]!r} is outside [0, {num_classes}) "
             "for a masked-in object"
         )
-    if chunk_size < 1:
-        raise Jaxvision3dError(f"chunk_size must be >= 1, got {chunk_size!r}")
+    return anchors, boxes, z, alpha, classes, masks, dims
 
-    ratios, scales = tuple(float(r) for r in ratios), tuple(float(s) for s in scales)
-    si, ri = anchor_bins(anchors, base_size=base_size, ratios=ratios, scales=scales)
-    num_bins = len(scales) * len(ratios)
-    bin_of_anchor = si * len(ratios) + ri  # (N,) row-major (scale, ratio)
+
+def _pair_values(z, alpha, orientation: str) -> np.ndarray:
+    """``(F, G, 3)`` the binned channels ``[z, o1, o2]`` of every object."""
     if orientation == "sin2a_cos2a":
         o1, o2 = np.sin(2.0 * alpha), np.cos(2.0 * alpha)
     else:
         o1, o2 = np.sin(alpha), np.cos(alpha)
-    values = np.stack([z, o1, o2], axis=-1)  # (F, G, 3)
+    return np.stack([z, o1, o2], axis=-1)
 
+
+def _accumulate_bins(
+    anchors,
+    boxes,
+    values,
+    classes,
+    masks,
+    bin_of_anchor,
+    *,
+    num_classes: int,
+    num_bins: int,
+    fg_iou: float,
+    chunk_size: int,
+):
+    """``(counts (C, B), sums (C, B, 3), squares (C, B, 3))`` of the (anchor, GT) pairs.
+
+    Per chunk of frames and per class, every anchor is paired with its best-IoU object of that
+    class; pairs with IoU > ``fg_iou`` add the object's ``values`` to the anchor's bin.
+    """
     counts = np.zeros((num_classes, num_bins), np.int64)
     sums = np.zeros((num_classes, num_bins, 3), np.float64)
     squares = np.zeros((num_classes, num_bins, 3), np.float64)
     a = anchors[None, :, None, :]  # (1, N, 1, 4)
-    area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
-    for start in range(0, fg[0], chunk_size):
-        b = boxes[start : start + chunk_size, None, :, :]  # (f, 1, G, 4)
-        iw = np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0])
-        ih = np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1])
-        inter = np.maximum(iw, 0.0) * np.maximum(ih, 0.0)
-        area_b = np.maximum(b[..., 2] - b[..., 0], 0) * np.maximum(b[..., 3] - b[..., 1], 0)
-        union = np.maximum(area_a + area_b - inter, 1e-8)
-        iou = inter / union  # (f, N, G)
+    for start in range(0, boxes.shape[0], chunk_size):
+        chunk = slice(start, start + chunk_size)
+        iou = iou_2d_pairs(a, boxes[chunk, None, :, :])  # (f, N, G)
         for c in range(num_classes):
-            own = masks[start : start + chunk_size] & (classes[start : start + chunk_size] == c)
+            own = masks[chunk] & (classes[chunk] == c)
             if not np.any(own):
                 continue
             iou_c = np.where(own[:, None, :], iou, -1.0)
@@ -232,8 +291,14 @@ def compute_anchor_priors(
             for k in range(3):
                 sums[c, :, k] += np.bincount(bins, weights=vals[:, k], minlength=num_bins)
                 squares[c, :, k] += np.bincount(bins, weights=vals[:, k] ** 2, minlength=num_bins)
+    return counts, sums, squares
 
-    mean, std = _bin_statistics(sums, squares, counts, min_samples=min_samples, min_std=min_std)
+
+def _dims_statistics(dims, classes, masks, num_classes: int, *, min_std: float):
+    """``(num_objects (C,), mean (C, 3), std (C, 3))`` of the objects' ``[w, h, l]`` per class.
+
+    Classes without objects get the inert prior mean 0, std 1; NaN or tiny stds become 1.
+    """
     num_objects = np.zeros(num_classes, np.int64)
     dim_mean = np.zeros((num_classes, 3))
     dim_std = np.zeros((num_classes, 3))
@@ -248,24 +313,7 @@ def compute_anchor_priors(
         else:  # no object of this class: the dims prior is meaningless, make it inert
             dim_mean[c], dim_std[c] = 0.0, 1.0
     dim_std = np.where(np.isnan(dim_std) | (dim_std < min_std), 1.0, dim_std)
-
-    shape = (num_classes, len(scales), len(ratios))
-    mean = np.concatenate(
-        [mean.reshape(shape + (3,)), np.broadcast_to(dim_mean[:, None, None], shape + (3,))], -1
-    )
-    std = np.concatenate(
-        [std.reshape(shape + (3,)), np.broadcast_to(dim_std[:, None, None], shape + (3,))], -1
-    )
-    return AnchorPriors(
-        mean=mean,
-        std=std,
-        count=counts.reshape(shape),
-        num_objects=num_objects,
-        orientation=orientation,
-        base_size=float(base_size),
-        ratios=ratios,
-        scales=scales,
-    )
+    return num_objects, dim_mean, dim_std
 
 
 _NPZ_KEYS = ("mean", "std", "count", "num_objects", "orientation", "base_size", "ratios", "scales")

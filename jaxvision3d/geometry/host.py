@@ -10,11 +10,14 @@ against :mod:`.boxes3d` and :mod:`.poses` to 1e-9 in float64):
   centre, half extents and yaw (the renderer's primitives);
 * :func:`clip_box_edges` / :func:`clipped_box_rectangles`: the 12 box edges clipped at a near
   plane and the rectangle of the kept points, the rule of :func:`.boxes3d.project_box`;
+* :func:`iou_2d_pairs`: IoU of axis-aligned 2D boxes, broadcasting (all pairs of ``(N, 4)`` and
+  ``(M, 4)`` boxes as ``iou_2d_pairs(a[:, None], b[None])``), as :func:`.iou.iou_2d_pairs`;
 * :func:`rigid_inverse`: ``(R^T, -R^T t)`` of rigid transforms, as :func:`.poses.inverse`;
 * :func:`rotation_error` / :func:`is_rotation`: the orthonormality check of rotation blocks
   read from files.
 
-Arrays are float64; nothing here imports JAX.
+Arrays are float64 (:func:`iou_2d_pairs` keeps float32 inputs float32); nothing here imports
+JAX.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ __all__ = [
     "centred_box_corners",
     "clip_box_edges",
     "clipped_box_rectangles",
+    "iou_2d_pairs",
     "is_rotation",
     "rigid_inverse",
     "rotation_error",
@@ -152,6 +156,32 @@ def clipped_box_rectangles(points, near: float = 0.1, *, K=None) -> tuple[np.nda
     )
     valid = keep.any(-1)
     return np.where(valid[:, None], rect, 0.0), valid
+
+
+def iou_2d_pairs(a, b) -> np.ndarray:
+    """IoU of corresponding boxes ``[x1, y1, x2, y2]`` (KITTI: no ``+1``); broadcasts.
+
+    Args:
+      a: ``(..., 4)`` boxes, pixels; float arrays keep their dtype (others become float64).
+      b: ``(..., 4)`` boxes, leading axes broadcastable with ``a``'s.
+
+    Returns:
+      ``(...)`` IoU, ``inter / max(union, 1e-8)``: degenerate (inverted or empty) boxes have
+      area 0 and IoU 0. Equals :func:`.iou.iou_2d_pairs` up to rounding, except for unions
+      below ``1e-8`` px^2.
+    """
+    a, b = _as_float(a), _as_float(b)
+    iw = np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0])
+    ih = np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1])
+    inter = np.maximum(iw, 0.0) * np.maximum(ih, 0.0)
+    area_a = np.maximum(a[..., 2] - a[..., 0], 0) * np.maximum(a[..., 3] - a[..., 1], 0)
+    area_b = np.maximum(b[..., 2] - b[..., 0], 0) * np.maximum(b[..., 3] - b[..., 1], 0)
+    return inter / np.maximum(area_a + area_b - inter, 1e-8)
+
+
+def _as_float(x) -> np.ndarray:
+    x = np.asarray(x)
+    return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
 
 
 def rigid_inverse(T) -> np.ndarray:

@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxvision3d.geometry import boxes3d, host, poses
+from jaxvision3d.geometry import boxes3d, host, iou, poses
 
 TOL = 1e-9
 P2 = np.array(  # KITTI frame 000008's P2 (a translation column, so w = z + P[2, 3])
@@ -117,6 +117,29 @@ def test_rigid_inverse_matches_poses_and_linalg():
     np.testing.assert_allclose(got[3] @ T[3], np.eye(4), atol=TOL)
     with pytest.raises(ValueError):
         host.rigid_inverse(np.eye(3))
+
+
+def _random_boxes(rng: np.random.Generator, n: int) -> np.ndarray:
+    xy = rng.uniform(0, 100, (n, 2))
+    wh = rng.uniform(1, 40, (n, 2))
+    return np.concatenate([xy, xy + wh], -1)
+
+
+def test_iou_2d_pairs_matches_iou():
+    rng = np.random.default_rng(6)
+    a, b = _random_boxes(rng, 30), _random_boxes(rng, 20)
+    b[:5] = a[:5] + rng.normal(0, 2, (5, 4))  # some large overlaps
+    got = host.iou_2d_pairs(a[:, None], b[None])
+    assert got.shape == (30, 20) and got.dtype == np.float64
+    assert (got > 0.5).any() and (got == 0).any()
+    with jax.enable_x64(True):
+        ref, ref_pairs = np.asarray(iou.iou_2d(a, b)), np.asarray(iou.iou_2d_pairs(a[:20], b))
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(host.iou_2d_pairs(a[:20], b), ref_pairs, rtol=0, atol=1e-12)
+    # float32 stays float32; integer boxes become float64; a degenerate box has IoU 0.
+    assert host.iou_2d_pairs(a.astype(np.float32), b[0].astype(np.float32)).dtype == np.float32
+    assert host.iou_2d_pairs([0, 0, 2, 2], [1, 1, 3, 3]) == pytest.approx(1 / 7)
+    assert host.iou_2d_pairs([0, 0, 2, 2], [2, 2, 1, 1]) == 0.0
 
 
 def test_rotation_error_and_check():
