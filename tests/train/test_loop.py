@@ -17,11 +17,17 @@ from jaxvision3d.train import state as state_lib
 
 
 class TinyNet(nn.Module):
-    """Dense -> BatchNorm -> ReLU -> Dropout -> Dense: exercises params, batch_stats and keys."""
+    """Dense -> BatchNorm -> ReLU -> Dropout -> Dense: exercises params, batch_stats and keys.
+
+    The first Dense has no bias: a bias before a training-mode BatchNorm cancels in the batch
+    mean, so its true gradient is 0 and Adam turns the rounding noise of that 0 (which differs
+    between jitted and eager code, and between jax 0.10 and 0.12) into updates of +-lr.
+    Comparing such updates is comparing noise.
+    """
 
     @nn.compact
     def __call__(self, x, *, train: bool):
-        x = nn.Dense(8)(x)
+        x = nn.Dense(8, use_bias=False)(x)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9)(x)
         x = nn.Dropout(0.2, deterministic=not train)(nn.relu(x))
         return {"y": nn.Dense(1)(x)[..., 0]}
@@ -64,7 +70,7 @@ def test_create_train_state(setup):
     st = state_lib.create_train_state(variables, tx)
     assert int(st.step) == 0 and int(st.skipped_nonfinite) == 0
     assert st.batch_stats is variables["batch_stats"]
-    assert state_lib.param_count(st.params) == 4 * 8 + 8 + 8 * 2 + 8 + 1
+    assert state_lib.param_count(st.params) == 4 * 8 + 8 * 2 + 8 + 1
     no_bn = state_lib.create_train_state({"params": variables["params"]}, tx)
     assert no_bn.batch_stats == {}
     # a pure pytree: flattening and rebuilding gives the same state
