@@ -19,6 +19,18 @@ Formats (KITTI object devkit ``readme.txt``):
 * **Velodyne scan**: little-endian float32 records ``x y z reflectance`` (LiDAR frame, metres).
 * **Split file**: one frame id per line (``000000``).
 
+Text hygiene, the same for label / result, calibration and split files: a UTF-8 byte-order mark
+at the very start of the file is stripped with a ``warnings.warn`` naming the file (editors on
+Windows write one; it changes no value). Any other Unicode format character (category ``Cf``:
+BOM elsewhere, zero-width space / joiner, soft hyphen, direction marks, ...) anywhere in a line is
+an error, as are control characters, and so is a carriage return that does not end a ``\r\n``
+pair (old Mac "CR" line endings would otherwise run all lines together).
+
+Field ranges of label / result lines: ``truncated`` in [0, 1] or exactly ``-1`` (DontCare and
+result files), ``occluded`` in {-1, 0, 1, 2, 3}, dimensions all positive or the ``-1 -1 -1``
+placeholder, 2D boxes not inverted and, for ground-truth lines (no score), of positive width and
+height (result lines may carry a degenerate box: it simply matches nothing).
+
 Every parser raises :class:`jaxvision3d.errors.LabelError` (labels, results, split lists),
 :class:`~jaxvision3d.errors.CalibrationError` (calibration) or
 :class:`~jaxvision3d.errors.FileFormatError` (scans) naming the file and the 1-based line; it never
@@ -77,6 +89,48 @@ def _float_or_none(token: str) -> float | None:
     if not np.isfinite(value):  # overflow such as 1e999
         return None
     return value
+
+
+_BOM = "\ufeff"
+
+
+def _checked_lines(text: str, path: PathLike | None, error: type[FileFormatError]):
+    """Yields ``(lineno, line)`` for the lines of ``text``, stripped of spaces, tabs and a final
+    ``\r``; blank lines are skipped.
+
+    A leading byte-order mark is stripped with a warning naming the file. Raises ``error`` at the
+    line for a bare ``\r`` (CR line endings), a Unicode format character (``Cf``) or a control
+    character (``Cc``, tab excepted).
+    """
+    if text.startswith(_BOM):
+        warnings.warn(
+            f"{path if path is not None else '<text>'}: UTF-8 byte-order mark at the start of the "
+            "file stripped",
+            stacklevel=3,
+        )
+        text = text[1:]
+    for lineno, raw in enumerate(text.split("\n"), start=1):
+        body = raw[:-1] if raw.endswith("\r") else raw
+        if "\r" in body:
+            raise error(
+                "the file uses CR line endings (a '\\r' without '\\n', old Mac style); "
+                "convert it to '\\n' line endings",
+                path=path,
+                line=lineno,
+            )
+        for ch in body:
+            cat = unicodedata.category(ch)
+            if cat == "Cf" or (cat == "Cc" and ch != "\t"):
+                kind = "format" if cat == "Cf" else "control"
+                raise error(
+                    f"{kind} character U+{ord(ch):04X} ({unicodedata.name(ch, 'unnamed')}) in "
+                    f"line {body!r}",
+                    path=path,
+                    line=lineno,
+                )
+        line = body.strip(" \t")
+        if line:
+            yield lineno, line
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,10 +263,12 @@ def parse_label_text(
       The frame's objects.
 
     Raises:
-      LabelError: wrong field count, a field that is not a finite decimal number, a non-integral
-        occlusion level, negative dimensions (other than the ``-1 -1 -1`` DontCare
-        placeholder), an inverted 2D box (``x2 < x1`` or ``y2 < y1``) or a class name holding
-        control characters.
+      LabelError: wrong field count, a field that is not a finite decimal number, ``truncated``
+        outside [0, 1] other than ``-1``, ``occluded`` outside {-1, 0, 1, 2, 3}, zero or negative
+        dimensions (other than the ``-1 -1 -1`` placeholder), an inverted 2D box (``x2 < x1``
+        or ``y2 < y1``), a zero-area 2D box on a ground-truth (15-field) line, a control or
+        Unicode format character anywhere in a line, or CR line endings. A leading byte-order
+        mark is stripped with a warning.
     """
     if with_score is None:
         allowed = (15, 16)
@@ -222,10 +278,7 @@ def parse_label_text(
         allowed = (15,)
     names: list[str] = []
     rows: list[list[float]] = []
-    for lineno, raw in enumerate(text.split("\n"), start=1):
-        line = raw.strip(" \t\r")
-        if not line:
-            continue
+    for lineno, line in _checked_lines(text, path, LabelError):
         tokens = _SEP.split(line)
         if len(tokens) not in allowed:
             want = " or ".join(str(a) for a in allowed)
@@ -247,16 +300,36 @@ def parse_label_text(
             values.append(value)
         if len(values) == 14:
             values.append(np.nan)
+        trunc = values[0]
+        if not (0.0 <= trunc <= 1.0 or trunc == -1.0):
+            raise LabelError(
+                f"truncated must be in [0, 1] (or -1 for DontCare / results), got {tokens[1]!r}",
+                path=path,
+                line=lineno,
+            )
         occ = values[1]
         if occ != int(occ) or abs(occ) >= 2**31:
             raise LabelError(
                 f"occluded must be a (32-bit) integer, got {tokens[2]!r}", path=path, line=lineno
+            )
+        if occ not in (-1, 0, 1, 2, 3):
+            raise LabelError(
+                f"occluded must be one of -1, 0, 1, 2, 3, got {tokens[2]!r}",
+                path=path,
+                line=lineno,
             )
         dims = values[7:10]
         if any(d < 0 for d in dims) and not all(d == -1 for d in dims):
             raise LabelError(
                 f"negative dimensions h w l = {tokens[8]} {tokens[9]} {tokens[10]} "
                 "(only the DontCare placeholder -1 -1 -1 is allowed)",
+                path=path,
+                line=lineno,
+            )
+        if any(d == 0 for d in dims):
+            raise LabelError(
+                f"zero dimensions h w l = {tokens[8]} {tokens[9]} {tokens[10]} "
+                "(must be positive, or the placeholder -1 -1 -1)",
                 path=path,
                 line=lineno,
             )
@@ -267,9 +340,12 @@ def parse_label_text(
                 path=path,
                 line=lineno,
             )
-        if any(unicodedata.category(ch) == "Cc" for ch in tokens[0]):
+        if len(tokens) == 15 and (x2 == x1 or y2 == y1):
             raise LabelError(
-                f"class name {tokens[0]!r} holds control characters", path=path, line=lineno
+                f"zero-area 2D box x1 y1 x2 y2 = {tokens[4]} {tokens[5]} {tokens[6]} {tokens[7]} "
+                "in a ground-truth line",
+                path=path,
+                line=lineno,
             )
         names.append(tokens[0])
         rows.append(values)
@@ -395,17 +471,22 @@ def format_label_lines(objects: KittiObjects | Mapping[str, np.ndarray]) -> list
       One string per object, without newline.
 
     Raises:
-      LabelError: a name is empty or holds whitespace or control characters, or a value is not
-        finite.
+      LabelError: a name is empty or holds whitespace, control or format characters, or a value
+        is not finite.
     """
     if not isinstance(objects, KittiObjects):
         objects = KittiObjects.from_arrays(**{k: objects.get(k) for k in _FIELD_NAMES})
     lines = []
     for i in range(len(objects)):
         name = str(objects.name[i])
-        if not name or _SEP.search(name) or any(unicodedata.category(c) == "Cc" for c in name):
+        if (
+            not name
+            or _SEP.search(name)
+            or any(unicodedata.category(c) in ("Cc", "Cf") for c in name)
+        ):
             raise LabelError(
-                f"object {i}: class name {name!r} is empty or holds whitespace / control characters"
+                f"object {i}: class name {name!r} is empty or holds whitespace / control / "
+                "format characters"
             )
         nums = [
             objects.truncated[i],
@@ -516,14 +597,13 @@ def parse_calib_text(
 
     Raises:
       CalibrationError: a malformed key, a value that is not a finite decimal number, a wrong
-        value count, a repeated key or a missing required key.
+        value count, a repeated key, a missing required key, a control or Unicode format
+        character, or CR line endings. A leading byte-order mark is stripped with a warning (as
+        for label files).
     """
     found: dict[str, np.ndarray] = {}
     extra: dict[str, np.ndarray] = {}
-    for lineno, raw in enumerate(text.split("\n"), start=1):
-        line = raw.strip(" \t\r")
-        if not line:
-            continue
+    for lineno, line in _checked_lines(text, path, CalibrationError):
         tokens = _SEP.split(line)
         key = tokens[0]
         if key.endswith(":"):
@@ -620,16 +700,16 @@ def read_split_file(path: PathLike) -> list[str]:
       The ids as written (``"000001"``), in file order.
 
     Raises:
-      LabelError: the file is missing, or a line holds more than one token.
+      LabelError: the file is missing, lists no id at all, or a line holds more than one token
+        (or bad characters / CR line endings, as for label files).
     """
     text = _read_text(path, LabelError)
     ids = []
-    for lineno, raw in enumerate(text.split("\n"), start=1):
-        line = raw.strip(" \t\r")
-        if not line:
-            continue
+    for lineno, line in _checked_lines(text, path, LabelError):
         tokens = _SEP.split(line)
         if len(tokens) != 1 or not re.fullmatch(r"[\w.-]+", line, re.ASCII):
             raise LabelError(f"expected one frame id, got {line!r}", path=path, line=lineno)
         ids.append(line)
+    if not ids:
+        raise LabelError("split file lists no frame ids (it is empty or blank)", path=path)
     return ids
