@@ -83,6 +83,8 @@ __all__ = [
     "DIFFICULTIES",
     "METRICS",
     "MIN_HEIGHT",
+    "KITTI_CLASSES",
+    "MAX_OBJECTS_PER_FRAME",
     "MAX_OCCLUSION",
     "MAX_TRUNCATION",
     "N_SAMPLE_PTS",
@@ -113,6 +115,21 @@ DEFAULT_NEIGHBOURS: dict[str, tuple[str, ...]] = {
     "Car": ("Van",),
     "Pedestrian": ("Person_sitting",),
 }
+#: Every class name of the KITTI object benchmark (others are "unknown" to the evaluation).
+KITTI_CLASSES = (
+    "Car",
+    "Van",
+    "Truck",
+    "Pedestrian",
+    "Person_sitting",
+    "Cyclist",
+    "Tram",
+    "Misc",
+    "DontCare",
+)
+#: Default limit on objects in one frame (KITTI frames hold < 100).
+MAX_OBJECTS_PER_FRAME = 10_000
+_PROGRESS_MIN_FRAMES = 2_000
 _NO_DETECTION = -10000000.0  # the reference's "no detection yet" score sentinel
 _PAIR_CHUNK = 1 << 15  # largest padded IoU call
 _MIN_BUCKET = 1 << 10
@@ -261,6 +278,75 @@ def _frame_pairs(a_sel: np.ndarray, a: _Flat, b_sel: np.ndarray, b: _Flat):
     return ia[rep_a], ib[jb]
 
 
+def _interval_pairs(frame_a, lo_a, hi_a, frame_b, lo_b, hi_b):
+    """All (i, j) with ``frame_a[i] == frame_b[j]`` and closed intervals that intersect
+    (``lo_b[j] <= hi_a[i]`` and ``lo_a[i] <= hi_b[j]``), without forming all same-frame pairs.
+
+    The bounds are replaced by their exact ranks among all bounds (ties kept), so that the frame
+    can be folded into one integer key; each intersecting pair is found once, either as "b
+    starts inside a" or as "a starts strictly inside b".
+    """
+    na = lo_a.shape[0]
+    allv = np.concatenate([lo_a, hi_a, lo_b, hi_b])
+    _, rank = np.unique(allv, return_inverse=True)
+    rank = rank.reshape(-1).astype(np.int64)
+    span = int(rank.max()) + 2 if rank.size else 2
+    ka_lo = frame_a * span + rank[:na]
+    ka_hi = frame_a * span + rank[na : 2 * na]
+    nb = lo_b.shape[0]
+    kb_lo = frame_b * span + rank[2 * na : 2 * na + nb]
+    kb_hi = frame_b * span + rank[2 * na + nb :]
+
+    def starts_inside(k_lo_x, k_hi_x, k_lo_y, strict):
+        # pairs (x, y) with lo_y in [lo_x, hi_x] (lo_y in (lo_x, hi_x] when strict)
+        order = np.argsort(k_lo_y, kind="stable")
+        sorted_lo = k_lo_y[order]
+        first = np.searchsorted(sorted_lo, k_lo_x, side="right" if strict else "left")
+        last = np.searchsorted(sorted_lo, k_hi_x, side="right")
+        count = np.maximum(last - first, 0)
+        rep = np.repeat(np.arange(k_lo_x.shape[0]), count)
+        start = np.cumsum(count) - count
+        offs = np.arange(rep.shape[0]) - start[rep]
+        return rep, order[first[rep] + offs]
+
+    i1, j1 = starts_inside(ka_lo, ka_hi, kb_lo, strict=False)
+    j2, i2 = starts_inside(kb_lo, kb_hi, ka_lo, strict=True)
+    return np.concatenate([i1, i2]), np.concatenate([j1, j2])
+
+
+def _near_pairs(a_sel, a: _Flat, b_sel, b: _Flat, need_2d: bool, need_bev: bool):
+    """The (i, j) of :func:`_frame_pairs` whose IoU can be non-zero in some metric: 2D boxes
+    that intersect (``need_2d``) or BEV footprints that :func:`_rotated_ious` does not skip
+    (``need_bev``); same a-major order. Every other same-frame pair has IoU 0 everywhere."""
+    ia = np.flatnonzero(a_sel)
+    ib = np.flatnonzero(b_sel)
+    keys = []
+    if need_2d:
+        ba, bb = a.bbox[ia], b.bbox[ib]
+        i, j = _interval_pairs(a.frame[ia], ba[:, 0], ba[:, 2], b.frame[ib], bb[:, 0], bb[:, 2])
+        gi, gj = ia[i], ib[j]
+        # the exact test of _iou_2d_f64 (iw > 0 and ih > 0)
+        iw = np.minimum(a.bbox[gi, 2], b.bbox[gj, 2]) - np.maximum(a.bbox[gi, 0], b.bbox[gj, 0])
+        ih = np.minimum(a.bbox[gi, 3], b.bbox[gj, 3]) - np.maximum(a.bbox[gi, 1], b.bbox[gj, 1])
+        ok = (iw > 0) & (ih > 0)
+        keys.append(gi[ok] * b.frame.shape[0] + gj[ok])
+    if need_bev:
+        xa, xb = a.boxes3d[ia], b.boxes3d[ib]
+        # Superset of _rotated_ious's "near" test, widened against rounding; exact test below.
+        ra = (0.5 * np.hypot(xa[:, 4], xa[:, 5])) * (1.0 + 2e-4) + 1e-3
+        rb = (0.5 * np.hypot(xb[:, 4], xb[:, 5])) * (1.0 + 2e-4) + 1e-3
+        i, j = _interval_pairs(
+            a.frame[ia], xa[:, 0] - ra, xa[:, 0] + ra, b.frame[ib], xb[:, 0] - rb, xb[:, 0] + rb
+        )
+        gi, gj = ia[i], ib[j]
+        keep = _bev_near(b.boxes3d[gj], a.boxes3d[gi])
+        keys.append(gi[keep] * b.frame.shape[0] + gj[keep])
+    if not keys:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    key = np.unique(np.concatenate(keys))
+    return key // b.frame.shape[0], key % b.frame.shape[0]
+
+
 # ----------------------------------------------------------------------------------------- IoUs
 
 
@@ -305,6 +391,16 @@ def _batched_pairs(fn, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def _bev_near(det_boxes: np.ndarray, gt_boxes: np.ndarray) -> np.ndarray:
+    """Whether the BEV footprints of (P, 7) pairs may touch (else BEV and 3D IoU are 0)."""
+    dims_ok = np.all(det_boxes[:, 3:6] > 0, axis=1) & np.all(gt_boxes[:, 3:6] > 0, axis=1)
+    r_det = 0.5 * np.hypot(det_boxes[:, 4], det_boxes[:, 5])
+    r_gt = 0.5 * np.hypot(gt_boxes[:, 4], gt_boxes[:, 5])
+    dist = np.hypot(det_boxes[:, 0] - gt_boxes[:, 0], det_boxes[:, 2] - gt_boxes[:, 2])
+    # Circumscribed circles apart (with a generous margin): the footprints are disjoint.
+    return dims_ok & (dist <= (r_det + r_gt) * (1.0 + 1e-4) + 1e-3)
+
+
 def _rotated_ious(det_boxes: np.ndarray, gt_boxes: np.ndarray, need: Sequence[str]):
     """BEV and 3D IoU of (P, 7) pairs; pairs whose footprints cannot touch are skipped (IoU 0)."""
     from jaxvision3d.geometry import iou as iou_lib
@@ -313,13 +409,7 @@ def _rotated_ious(det_boxes: np.ndarray, gt_boxes: np.ndarray, need: Sequence[st
     result = {m: np.zeros(n, dtype=np.float64) for m in need}
     if n == 0 or not need:
         return result
-    dims_ok = np.all(det_boxes[:, 3:6] > 0, axis=1) & np.all(gt_boxes[:, 3:6] > 0, axis=1)
-    r_det = 0.5 * np.hypot(det_boxes[:, 4], det_boxes[:, 5])
-    r_gt = 0.5 * np.hypot(gt_boxes[:, 4], gt_boxes[:, 5])
-    dist = np.hypot(det_boxes[:, 0] - gt_boxes[:, 0], det_boxes[:, 2] - gt_boxes[:, 2])
-    # Circumscribed circles apart (with a generous margin): the footprints are disjoint.
-    near = dims_ok & (dist <= (r_det + r_gt) * (1.0 + 1e-4) + 1e-3)
-    idx = np.flatnonzero(near)
+    idx = np.flatnonzero(_bev_near(det_boxes, gt_boxes))
     a = det_boxes[idx].astype(np.float32)
     b = gt_boxes[idx].astype(np.float32)
     if "bev" in need:
@@ -606,8 +696,11 @@ def evaluate_detailed(
     compute_aos: bool | None = None,
     neighbours: Mapping[str, Sequence[str]] | None = None,
     frame_ids: Sequence[str] | None = None,
+    strict: bool = False,
+    max_objects_per_frame: int | None = MAX_OBJECTS_PER_FRAME,
+    progress: bool | None = None,
 ) -> dict:
-    """Like :func:`evaluate`, also returning the precision curves.
+    """Like :func:`evaluate` (same arguments), also returning the precision curves.
 
     Returns:
       ``{"metrics": evaluate's dict, "curves": {"<Class>/<metric>/<difficulty>@<overlap>":
@@ -626,23 +719,41 @@ def evaluate_detailed(
         compute_aos = _predictions_have_alpha(dts)
     want_aos = compute_aos and "aos" in metrics
 
+    _check_frame_sizes(gts, dts, frame_ids, max_objects_per_frame)
     gt = _flatten(gts)
     dt = _flatten(dts)
     _check_finite(gt, "ground-truth", frame_ids, need_score=False)
     _check_finite(dt, "prediction", frame_ids, need_score=True)
-    pairs = _pair_tables(gt, dt, [c.lower() for c in classes], neigh, metrics, want_aos)
+    _check_unknown_classes(gt, dt, classes, neigh, ov_sets, frame_ids, strict)
+    min_overlap = min(v for sets in ov_sets.values() for s in sets for v in s)
+    pairs = _pair_tables(
+        gt, dt, [c.lower() for c in classes], neigh, metrics, want_aos, all_pairs=min_overlap < 0
+    )
     out = {"metrics": {}, "curves": {}, "thresholds": {}, "num_valid_gt": {}}
-    for cls in classes:
+    if progress is None:
+        progress = len(gts) >= _PROGRESS_MIN_FRAMES or _stderr_isatty()
+    steps = [(cls, d, diff) for cls in classes for d, diff in enumerate(DIFFICULTIES)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(steps), desc="KITTI eval", unit="class/difficulty", file=sys.stderr)
+    for cls, d, diff in steps:
         c = cls.lower()
         valid_class = np.where(gt.name == c, 1, np.where(np.isin(gt.name, neigh.get(c, ())), 0, -1))
-        for d, diff in enumerate(DIFFICULTIES):
-            gt_ign, det_ign = _ignore_flags(gt, dt, c, valid_class, d, height_convention)
-            n_valid = int(np.count_nonzero(gt_ign == 0))
-            out["num_valid_gt"][f"{cls}/{diff}"] = n_valid
-            key = f"{cls}/{{}}/{diff}"
-            _curves_of(
-                out, key, pairs, gt_ign, det_ign, n_valid, dt.score, ov_sets[cls], metrics, want_aos
-            )
+        if bar is not None:
+            bar.set_postfix_str(f"{cls} {diff}")
+        gt_ign, det_ign = _ignore_flags(gt, dt, c, valid_class, d, height_convention)
+        n_valid = int(np.count_nonzero(gt_ign == 0))
+        out["num_valid_gt"][f"{cls}/{diff}"] = n_valid
+        key = f"{cls}/{{}}/{diff}"
+        _curves_of(
+            out, key, pairs, gt_ign, det_ign, n_valid, dt.score, ov_sets[cls], metrics, want_aos
+        )
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     return {
         "metrics": out["metrics"],
         "curves": out["curves"],
@@ -651,6 +762,60 @@ def evaluate_detailed(
         "overlaps": ov_sets,
         "compute_aos": bool(want_aos),
     }
+
+
+def _stderr_isatty() -> bool:
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
+def _check_frame_sizes(gts, dts, frame_ids, limit) -> None:
+    """Raises LabelError naming the first frame with more than ``limit`` objects."""
+    if limit is None:
+        return
+    for what, frames in (("ground-truth", gts), ("prediction", dts)):
+        for i, f in enumerate(frames):
+            if len(f) > limit:
+                raise LabelError(
+                    f"{_where(what, i, frame_ids)}: {len(f)} objects in one frame, more than "
+                    f"max_objects_per_frame={limit} (KITTI frames hold < 100; pass a larger "
+                    "max_objects_per_frame, or --max-objects-per-frame, if this is intended)"
+                )
+
+
+def _check_unknown_classes(gt, dt, classes, neigh, ov_sets, frame_ids, strict) -> None:
+    """Warns once (or raises with ``strict``) about objects whose class the evaluation ignores
+    although it is neither a KITTI class nor an evaluated / neighbouring / DontCare class."""
+    known = {n.lower() for n in KITTI_CLASSES}
+    known |= {c.lower() for c in classes} | {c.lower() for c in ov_sets}
+    known |= set(neigh) | {n for v in neigh.values() for n in v}
+    found = []
+    for what, flat in (("ground truth", gt), ("predictions", dt)):
+        if not flat.name.size:
+            continue
+        unknown = ~np.isin(flat.name, list(known))
+        if unknown.any():
+            names, counts = np.unique(flat.raw_name[unknown], return_counts=True)
+            k = int(np.flatnonzero(unknown)[0])
+            frame = int(flat.frame[k])
+            listed = ", ".join(
+                f"{n!r} x{c}" for n, c in zip(names.tolist(), counts.tolist(), strict=True)
+            )
+            found.append(
+                f"{what}: {int(counts.sum())} objects of unknown classes {listed} (first in "
+                f"{_where(what, frame, frame_ids)})"
+            )
+    if not found:
+        return
+    message = (
+        "objects of classes that are not KITTI classes nor evaluated are ignored, as by the "
+        "official devkit: " + "; ".join(found)
+    )
+    if strict:
+        raise LabelError(message + " (strict=True)")
+    warnings.warn(message, stacklevel=3)
 
 
 def _check_options(height_convention, metrics, gt_annotations, predictions) -> None:
@@ -700,15 +865,20 @@ class _Pairs:
     dc_cover: np.ndarray  # (detections,) max 2D IoU with the frame's DontCare regions
 
 
-def _pair_tables(gt, dt, cls_lower, neigh, metrics, want_aos) -> _Pairs:
+def _pair_tables(gt, dt, cls_lower, neigh, metrics, want_aos, all_pairs=False) -> _Pairs:
+    """Candidate pairs and overlaps. Unless ``all_pairs`` (needed only for a negative minimum
+    overlap), pairs whose IoU is 0 in every metric are left out: they never qualify."""
     relevant_gt_names = set(cls_lower) | {n for c in cls_lower for n in neigh.get(c, ())}
     gt_rel = np.isin(gt.name, list(relevant_gt_names)) & (gt.raw_name != "DontCare")
     dt_rel = np.isin(dt.name, cls_lower) | (dt.height < max(MIN_HEIGHT))
-    pg, pd = _frame_pairs(gt_rel, gt, dt_rel, dt)
-    pair_iou = {"bbox": _iou_2d_f64(dt.bbox[pd], gt.bbox[pg], -1)}
     rot_needed = [m for m in ("bev", "3d") if m in metrics]
-    pair_iou.update(_rotated_ious(dt.boxes3d[pd], gt.boxes3d[pg], rot_needed))
     need_bbox = "bbox" in metrics or want_aos
+    if all_pairs:
+        pg, pd = _frame_pairs(gt_rel, gt, dt_rel, dt)
+    else:
+        pg, pd = _near_pairs(gt_rel, gt, dt_rel, dt, need_2d=need_bbox, need_bev=bool(rot_needed))
+    pair_iou = {"bbox": _iou_2d_f64(dt.bbox[pd], gt.bbox[pg], -1)}
+    pair_iou.update(_rotated_ious(dt.boxes3d[pd], gt.boxes3d[pg], rot_needed))
     pair_sim = None
     if want_aos:
         pair_sim = (1.0 + np.cos(gt.alpha[pg] - dt.alpha[pd])) / 2.0
@@ -716,7 +886,11 @@ def _pair_tables(gt, dt, cls_lower, neigh, metrics, want_aos) -> _Pairs:
     dc_sel = gt.raw_name == "DontCare"
     dc_cover = np.zeros(dt.name.shape[0])
     if need_bbox and dc_sel.any():
-        qd, qg = _frame_pairs(np.isin(dt.name, cls_lower), dt, dc_sel, gt)
+        dt_cls = np.isin(dt.name, cls_lower)
+        if all_pairs:
+            qd, qg = _frame_pairs(dt_cls, dt, dc_sel, gt)
+        else:  # coverage is 0 unless the boxes intersect
+            qd, qg = _near_pairs(dt_cls, dt, dc_sel, gt, need_2d=True, need_bev=False)
         cover = _iou_2d_f64(dt.bbox[qd], gt.bbox[qg], 0)
         np.maximum.at(dc_cover, qd, cover)
     return _Pairs(pg, pd, pair_iou, pair_sim, dc_cover)
@@ -790,6 +964,9 @@ def evaluate(
     compute_aos: bool | None = None,
     neighbours: Mapping[str, Sequence[str]] | None = None,
     frame_ids: Sequence[str] | None = None,
+    strict: bool = False,
+    max_objects_per_frame: int | None = MAX_OBJECTS_PER_FRAME,
+    progress: bool | None = None,
 ) -> dict[str, float]:
     """Evaluates detections with the official KITTI object protocol (module docstring).
 
@@ -810,6 +987,13 @@ def evaluate(
       neighbours: per class, GT classes ignored for it (default: Van for Car, Person_sitting for
         Pedestrian).
       frame_ids: frame names for error messages.
+      strict: objects whose class is neither a KITTI class (:data:`KITTI_CLASSES`) nor an
+        evaluated class, a neighbour or a class with overlaps are ignored like the devkit does,
+        with one warning per call naming the classes and counts; True raises LabelError instead.
+      max_objects_per_frame: a frame with more objects raises LabelError naming it and the count
+        (None: no limit).
+      progress: a tqdm bar on stderr over the (class, difficulty) steps; None shows it when there
+        are at least 2000 frames or stderr is a terminal.
 
     Returns:
       ``{"<Class>/<bbox|bev|3d|aos>/<easy|moderate|hard>/<AP11|AP40>@<overlap>": AP in percent}``
@@ -817,7 +1001,8 @@ def evaluate(
       ``Pedestrian/bev/hard/AP11@0.25``; ``aos`` uses the bbox overlaps.
 
     Raises:
-      LabelError: a non-finite value (NaN score, box, ...) or a malformed frame.
+      LabelError: a non-finite value (NaN score, box, ...), a malformed frame, a frame over
+        ``max_objects_per_frame``, or (``strict``) an unknown class.
       ShapeError: the two sequences have different lengths.
       ValueError: unknown metric, class without overlaps, bad ``height_convention``.
     """
@@ -831,6 +1016,9 @@ def evaluate(
         compute_aos=compute_aos,
         neighbours=neighbours,
         frame_ids=frame_ids,
+        strict=strict,
+        max_objects_per_frame=max_objects_per_frame,
+        progress=progress,
     )["metrics"]
 
 
@@ -923,9 +1111,11 @@ def read_eval_folders(
     if split is None:
         ids = None
     elif isinstance(split, str | os.PathLike):
-        ids = read_split_file(split)
+        ids = read_split_file(split)  # raises LabelError on an empty split file
     else:
         ids = list(split)
+        if not ids:
+            raise LabelError("the split lists no frame ids")
     gt = read_label_folder(gt_dir, ids)
     if ids is None:
         ids = sorted(p.stem for p in pathlib.Path(gt_dir).glob("*.txt"))
@@ -970,10 +1160,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="official",
         help="GT ignored at height <= MIN_HEIGHT (official) or < (prclibo)",
     )
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help="raise on objects of unknown classes instead of warning and ignoring them",
+    )
+    parser.add_argument(
+        "--max-objects-per-frame",
+        type=int,
+        default=MAX_OBJECTS_PER_FRAME,
+        help=f"raise on a frame with more objects (default {MAX_OBJECTS_PER_FRAME}; 0: no limit)",
+    )
     args = parser.parse_args(argv)
     gt, dt, ids = read_eval_folders(args.gt, args.pred, args.split)
     text, result = get_official_eval_result(
-        gt, dt, args.classes, height_convention=args.height_convention, frame_ids=ids
+        gt,
+        dt,
+        args.classes,
+        height_convention=args.height_convention,
+        frame_ids=ids,
+        strict=args.strict,
+        max_objects_per_frame=args.max_objects_per_frame or None,
     )
     sys.stdout.write(text)
     if args.json:
