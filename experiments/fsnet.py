@@ -303,6 +303,7 @@ def synthetic_root(cfg) -> pathlib.Path:
                 vo_noise=d.vo_noise,
                 crossing=d.crossing,
                 workers=max(1, d.num_workers),
+                overwrite=True,  # our cache: DONE is missing, so whatever is there is stale
             )
         (root / "DONE").write_text(f"{time.perf_counter() - t0:.1f} s\n")
     return root

@@ -221,6 +221,7 @@ def synthetic_root(cfg) -> pathlib.Path:
             seed=cfg.seed,
             rig=rig,
             val_fraction=cfg.data.val_fraction,
+            overwrite=True,  # our cache: DONE is missing, so whatever is there is stale
         )
         (root / "DONE").write_text(f"{time.perf_counter() - t0:.1f} s\n")
     return root

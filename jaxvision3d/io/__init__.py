@@ -13,12 +13,22 @@ the same folder, then ``os.replace``).
   nearest count and rejects values that do not fit, or, with ``rounding="devkit"``, follows the
   KITTI depth devkit (truncation, a valid pixel never 0, clipping at 65535).
 * `read_depth_png` / `write_depth_png`: the same with the KITTI depth scale 256 as default.
-* `atomic_write`, `atomic_write_bytes`, `atomic_write_text`, `atomic_savez`.
+* `atomic_write`, `atomic_write_bytes`, `atomic_write_text`, `atomic_savez`; `staged_directory`
+  builds a whole folder (a data set) under a temporary name and publishes it complete, with a
+  manifest (`read_manifest`), or not at all.
 * `cache_key`: a short SHA-256 digest of a JSON-able description, for cache file names.
 """
 
 from jaxvision3d.io.cache import array_digest, cache_key
-from jaxvision3d.io.files import atomic_savez, atomic_write, atomic_write_bytes, atomic_write_text
+from jaxvision3d.io.files import (
+    MANIFEST,
+    atomic_savez,
+    atomic_write,
+    atomic_write_bytes,
+    atomic_write_text,
+    read_manifest,
+    staged_directory,
+)
 from jaxvision3d.io.images import (
     KITTI_DEPTH_SCALE,
     encode_png,
@@ -32,6 +42,9 @@ from jaxvision3d.io.images import (
 
 __all__ = [
     "KITTI_DEPTH_SCALE",
+    "MANIFEST",
+    "read_manifest",
+    "staged_directory",
     "array_digest",
     "atomic_savez",
     "atomic_write",

@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import pathlib
+import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
+
+from jaxvision3d.errors import FileFormatError, Jaxvision3dError
+
+#: The manifest a `staged_directory` leaves in a complete folder.
+MANIFEST = "manifest.json"
 
 PathLike = str | os.PathLike
 
@@ -59,3 +68,82 @@ def atomic_savez(path: PathLike, **arrays) -> pathlib.Path:
             np.savez(f, **arrays)
 
     return atomic_write(path, write)
+
+
+def read_manifest(folder: PathLike) -> dict | None:
+    """The manifest of a folder written by `staged_directory`, or None (absent or unreadable)."""
+    path = pathlib.Path(folder) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return manifest if isinstance(manifest, dict) and manifest.get("complete") is True else None
+
+
+def _normalised(value: Any) -> Any:
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+@contextlib.contextmanager
+def staged_directory(
+    out: PathLike, *, manifest: dict[str, Any], overwrite: bool = False
+) -> Iterator[tuple[pathlib.Path, dict]]:
+    """Builds a folder under a temporary name and publishes it as ``out`` only when complete.
+
+    Yields ``(work, record)``: ``work`` is an empty folder beside ``out`` to write into, and
+    ``record`` a dict whose entries are added to the manifest (a summary, say). When the block
+    ends without an exception, ``<work>/manifest.json`` is written (``manifest`` + ``record`` +
+    ``"complete": true``) and ``work`` replaces ``out`` by renames; on any exception (SIGINT's
+    ``KeyboardInterrupt`` too) ``work`` is deleted and ``out`` stays as it was. A reader of the
+    folder therefore sees an old complete dataset, a new complete one, or none.
+
+    Args:
+      out: the folder to publish.
+      manifest: what the contents depend on, under ``"params"`` (compared with an existing
+        dataset's), plus anything else worth recording (``"layout"``, a version).
+      overwrite: replace an existing folder that holds other parameters, or is not a complete
+        dataset (no manifest: foreign files, or an interrupted run of an older version).
+
+    Raises:
+      FileFormatError: ``out`` is an existing file.
+      Jaxvision3dError: ``out`` is a non-empty folder that is not a complete dataset of the same
+        parameters, and ``overwrite`` is off.
+    """
+    out = pathlib.Path(out)
+    if out.exists() and not out.is_dir():
+        raise FileFormatError("the output names a file, not a folder", path=str(out))
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        existing = read_manifest(out)
+        if existing is None:
+            raise Jaxvision3dError(
+                f"{out}: not empty and not a complete dataset (no {MANIFEST}): an interrupted "
+                "run or other files; choose another folder or pass overwrite (--overwrite)"
+            )
+        old, new = existing.get("params"), _normalised(manifest.get("params"))
+        if old != new:
+            keys = sorted(
+                k
+                for k in set(old or {}) | set(new or {})
+                if (old or {}).get(k) != (new or {}).get(k)
+            )
+            raise Jaxvision3dError(
+                f"{out}: holds a dataset of other parameters (differing: {', '.join(keys)}); "
+                "choose another folder or pass overwrite (--overwrite)"
+            )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = pathlib.Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial-"))
+    record: dict[str, Any] = {}
+    try:
+        yield work, record
+        full = {**_normalised(manifest), **_normalised(record), "complete": True}
+        atomic_write_text(work / MANIFEST, json.dumps(full, indent=1, sort_keys=True) + "\n")
+        if out.exists():
+            old_dir = pathlib.Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
+            os.replace(out, old_dir / "data")
+            os.replace(work, out)
+            shutil.rmtree(old_dir, ignore_errors=True)
+        else:
+            os.replace(work, out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise

@@ -401,6 +401,7 @@ def test_cli_writes_layout_and_is_deterministic(tmp_path):
         )
     }
     expected |= {f"ImageSets/{s}.txt" for s in ("train", "val", "trainval")}
+    expected |= {"manifest.json"}  # the completion manifest (parameters without --workers)
     assert {str(p) for p in files} == expected
     for p in files:  # identical with two worker processes
         assert (tmp_path / "a" / p).read_bytes() == (tmp_path / "b" / p).read_bytes(), p

@@ -75,7 +75,7 @@ def _scene(out: dict, prefix: str, scene: S.Scene) -> None:
 
 
 def _files(out: dict, prefix: str, root: pathlib.Path) -> None:
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.name != "manifest.json"):
         out[f"{prefix}/{path.relative_to(root).as_posix()}"] = _sha(path.read_bytes())
 
 

@@ -287,7 +287,7 @@ def test_cli_writes_layout(tmp_path):
     out = tmp_path / "m"
     args = ["multi", "--out", str(out), "--num-frames", "2", "--seed", "3"]
     assert cli.main([*args, "--height", "32", "--width", "96", "--workers", "2"]) == 0
-    expected = {"datasets.json"}
+    expected = {"datasets.json", "manifest.json"}
     for n in NAMES:
         expected.add(f"{n}/dataset.json")
         expected |= {f"{n}/{d}/00000{i}.png" for d in ("image", "depth") for i in range(2)}

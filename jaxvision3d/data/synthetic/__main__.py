@@ -21,6 +21,7 @@ import time
 from jaxvision3d.data.synthetic.multi import DEFAULT_SPECS, multi_rigs, write_multi_dataset
 from jaxvision3d.data.synthetic.rig import PRESETS, camera_preset
 from jaxvision3d.data.synthetic.writers import write_object_dataset, write_sequence_dataset
+from jaxvision3d.errors import Jaxvision3dError
 
 
 def _positive_int(text: str) -> int:
@@ -79,7 +80,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "kind", choices=("object", "sequence", "multi"), help="which layout to write"
     )
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="output folder: written under a temporary name and published complete; a folder "
+        "holding a data set of other parameters is refused unless --overwrite",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an existing folder at --out"
+    )
     parser.add_argument(
         "--num-frames",
         type=_positive_int,
@@ -130,6 +139,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        return _generate(parser, args)
+    except Jaxvision3dError as e:  # bad output folder, parameters: one line, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: nothing written to {args.out}", file=sys.stderr)
+        return 130
+
+
+def _generate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.kind == "sequence" and args.fps <= 0:
         parser.error("--fps must be > 0")
     if args.camera == "kitti360_fisheye" and args.kind == "object":
@@ -146,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             width=args.width,
             depth=not args.no_depth,
             workers=args.workers,
+            overwrite=args.overwrite,
         )
         rigs = multi_rigs(DEFAULT_SPECS, height=args.height, width=args.width)
         sizes = ", ".join(
@@ -164,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             val_fraction=args.val_fraction,
             velodyne=not args.no_velodyne,
             workers=args.workers,
+            overwrite=args.overwrite,
         )
     else:
         summary = write_sequence_dataset(
@@ -178,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers,
             crossing=args.crossing,
             ego_mask=not args.no_ego_mask,
+            overwrite=args.overwrite,
         )
     elapsed = time.perf_counter() - start
     print(

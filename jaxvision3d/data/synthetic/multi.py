@@ -230,6 +230,7 @@ def _multi_chunk(job) -> list[dict[str, np.ndarray]]:
     return out
 
 
+@wr.published("multi")
 def write_multi_dataset(
     out: PathLike,
     *,
@@ -244,7 +245,8 @@ def write_multi_dataset(
     """Writes a collection of unified-JSON datasets (layout and contents: module docstring).
 
     Args:
-      out: output folder (created).
+      out: output folder, published complete (`writers.published`; ``overwrite=True``
+        replaces a folder of other parameters).
       num_frames: frames per dataset, >= 1.
       seed: collection seed (each dataset renders with :func:`dataset_seed` ``(seed, name)``).
       height, width: size of the ``kitti`` preset; the other presets scale by the same factors

@@ -61,6 +61,7 @@ import collections
 import concurrent.futures
 import dataclasses
 import functools
+import inspect
 import multiprocessing
 import os
 import pathlib
@@ -68,6 +69,7 @@ import pathlib
 import cv2
 import numpy as np
 
+from jaxvision3d import io
 from jaxvision3d.data.synthetic import scene as sc
 from jaxvision3d.data.synthetic.labels import object_labels
 from jaxvision3d.data.synthetic.render import View, render_view
@@ -85,9 +87,11 @@ __all__ = [
     "ego_mask",
     "ego_vehicle_region",
     "format_label_lines",
+    "is_complete",
     "kitti360_yaml_text",
     "object_scene",
     "paint_ego_vehicle",
+    "published",
     "read_depth_png",
     "render_object_frame",
     "sequence_scene",
@@ -468,6 +472,44 @@ class _Writer:
             self._pool.shutdown()
 
 
+#: Version of the written layouts, recorded in each data set's manifest.
+LAYOUT_VERSION = 1
+
+
+def published(layout: str):
+    """Makes a writer ``fn(out, **params)`` publish ``out`` complete or not at all.
+
+    The wrapped writer gains ``overwrite=False`` and writes into a temporary folder that replaces
+    ``out`` only when it finished (`jaxvision3d.io.staged_directory`); the folder then holds
+    ``manifest.json`` with the layout, the parameters (all but ``workers``, which do not change
+    the output) and the writer's summary. Writing over a folder holding other parameters, or
+    anything but a complete data set, needs ``overwrite=True``.
+    """
+
+    def wrap(fn):
+        signature = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def writer(out: PathLike, *, overwrite: bool = False, **kwargs):
+            bound = signature.bind(out, **kwargs)
+            bound.apply_defaults()
+            params = {k: v for k, v in bound.arguments.items() if k not in ("out", "workers")}
+            manifest = {"layout": layout, "version": LAYOUT_VERSION, "params": params}
+            with io.staged_directory(out, manifest=manifest, overwrite=overwrite) as (work, rec):
+                summary = fn(work, **kwargs)
+                rec["summary"] = summary
+            return summary
+
+        return writer
+
+    return wrap
+
+
+def is_complete(folder: PathLike) -> bool:
+    """Whether ``folder`` holds a data set a writer finished (its manifest says so)."""
+    return io.read_manifest(folder) is not None
+
+
 def _check_count(name: str, value: int, minimum: int = 1) -> int:
     if isinstance(value, bool) or int(value) != value or value < minimum:
         raise Jaxvision3dError(f"{name} must be an integer >= {minimum}, got {value!r}")
@@ -509,6 +551,7 @@ def _write_object_frame(root: pathlib.Path, name: str, frame: ObjectFrame, calib
         (root / "velodyne" / f"{name}.bin").write_bytes(frame.velodyne.astype("<f4").tobytes())
 
 
+@published("object")
 def write_object_dataset(
     out: PathLike,
     *,
@@ -522,7 +565,8 @@ def write_object_dataset(
     """Writes ``num_frames`` independent frames in the KITTI object layout (module docstring).
 
     Args:
-      out: output folder (created).
+      out: output folder, published complete (see `published`; ``overwrite=True`` replaces
+        a folder of other parameters).
       num_frames: number of frames, >= 1.
       seed: data-set seed.
       rig: cameras (default: the ``kitti`` preset at full resolution).
@@ -593,6 +637,7 @@ def _write_sequence_frame(seq, name, left: View, right: View, sparse, rig: Camer
     write_depth_png(seq / "vo_depth_2" / f"{name}.png", sparse)
 
 
+@published("sequence")
 def write_sequence_dataset(
     out: PathLike,
     *,
@@ -614,7 +659,8 @@ def write_sequence_dataset(
     ``crossing`` also across the road).
 
     Args:
-      out: output folder (created).
+      out: output folder, published complete (`writers.published`; ``overwrite=True``
+        replaces a folder of other parameters).
       num_frames: frames per sequence, >= 1.
       seed: data-set seed.
       rig: cameras (default: the ``kitti`` preset at full resolution).
