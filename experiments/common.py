@@ -156,6 +156,26 @@ def main(module_file: str, train_and_evaluate: Callable, default_workdir: str | 
     )
     flags.DEFINE_string("workdir", default_workdir or f"runs/{name}", "Output folder.")
 
+    def parse_flags(argv):
+        """absl's flag parsing, with config errors (a mistyped field, a value of the wrong
+        type, an unknown preset) as one ``error:`` line and exit status 2, not a traceback."""
+        try:
+            return flags.FLAGS(argv)
+        except flags.Error as e:
+            message = str(e)
+        except (AttributeError, KeyError, TypeError, ValueError) as e:
+            message = str(e.args[0] if e.args else e)
+        if "Traceback (most recent call last)" in message:  # an error inside get_config
+            head = message.split("Error whilst parsing config file")[0]
+            message = head + [ln for ln in message.splitlines() if ln.strip()][-1].strip()
+        message = message.replace("\\n", " ").replace("\\'", "'")  # repr-escaped text
+        message = " ".join(message.split())
+        if len(message) > 1 and message[0] == message[-1] == "'":  # a quoted repr: unwrap once
+            message = message[1:-1]
+        overrides = [a for a in argv[1:] if a.startswith("--config")]
+        print(f"error: {message} (in {' '.join(overrides) or '--config'})", file=sys.stderr)
+        sys.exit(2)
+
     def _run(argv):
         if len(argv) > 1:
             raise app.UsageError(f"unexpected arguments: {argv[1:]}")
@@ -165,4 +185,4 @@ def main(module_file: str, train_and_evaluate: Callable, default_workdir: str | 
         json.dump(metrics, sys.stdout, indent=2, sort_keys=True)
         print()
 
-    app.run(_run)
+    app.run(_run, flags_parser=parse_flags)

@@ -33,3 +33,29 @@ def test_gac_smoke_trains_resumes_and_evaluates(tmp_path):
     assert list((workdir / "figures").glob("*_det.png"))
     assert list((workdir / "figures").glob("*_gac_offsets.png"))
     assert json.loads((workdir / "metrics.json").read_text())["train/steps"] == 3
+
+
+def test_config_errors_are_one_line_without_traceback(tmp_path):
+    """A mistyped field, a bad value or an unknown preset: exit 2 and one ``error:`` line."""
+    import subprocess
+    import sys
+
+    base = [sys.executable, "-m", "experiments.gac_mono3d", f"--workdir={tmp_path}"]
+    cases = {
+        "--config.optim.lrr=1": 'Did you mean "lr"',
+        "--config.optim.lr=abc": "could not convert",
+    }
+    for override, expected in cases.items():
+        run = subprocess.run(
+            [*base, "--config=experiments/gac_mono3d.py:smoke", override],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert run.returncode == 2, run.stderr
+        assert expected in run.stderr and "Traceback" not in run.stderr, run.stderr
+    run = subprocess.run(
+        [*base, "--config=experiments/gac_mono3d.py:smok"], capture_output=True, text=True
+    )
+    assert run.returncode == 2 and "unknown preset 'smok'" in run.stderr
+    assert "Traceback" not in run.stderr
