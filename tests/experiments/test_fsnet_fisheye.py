@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pathlib
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -77,7 +79,9 @@ def test_fsnet_fisheye_smoke_end_to_end(smoke_config, tmp_path):
     config = smoke_config.copy_and_resolve_references()
     workdir = tmp_path / "run"
     metrics = fsnet_fisheye.train_and_evaluate(config, str(workdir))
-    for key in ("depth/abs_rel", "radial/abs_rel", "radial/median_ratio", "kitti360_real/abs_rel"):
+    real = pathlib.Path(config.eval.real_kitti360).is_dir()  # ../shared/data, when present
+    keys = ["depth/abs_rel", "radial/abs_rel", "radial/median_ratio"]
+    for key in keys + ["kitti360_real/abs_rel"] * real:
         assert np.isfinite(metrics[key]), key
-    assert (workdir / "figures" / "kitti360_real_depth.png").is_file()
+    assert (workdir / "figures" / "kitti360_real_depth.png").is_file() == real
     assert list((workdir / "figures").glob("*_bev.png"))
