@@ -88,6 +88,7 @@ import numpy as np
 from jaxvision3d.errors import CameraParameterError, FileFormatError, LabelError
 from jaxvision3d.geometry.cameras import Camera, KannalaBrandt, MeiUnified, Pinhole
 from jaxvision3d.geometry.host import is_rotation, rotation_error
+from jaxvision3d.io import atomic_write_text
 
 __all__ = [
     "FORMAT",
@@ -686,6 +687,11 @@ def read_unified_json(path: PathLike, *, base_dir: PathLike | None = None) -> Un
         ) from None
     except ValueError as exc:
         raise UnifiedJsonError(f"invalid JSON: {exc}", path=str(path)) from None
+    except RecursionError:
+        raise UnifiedJsonError(
+            "invalid JSON: nested too deeply (a unified-JSON file is a few levels deep)",
+            path=str(path),
+        ) from None
     return parse_unified(obj, path=path, base_dir=base_dir)
 
 
@@ -781,8 +787,7 @@ def write_unified_json(path: PathLike, dataset: UnifiedDataset, *, indent: int |
     doc = to_json_dict(dataset, relative_to=path.parent)
     text = json.dumps(doc, indent=indent, allow_nan=False)
     parse_unified(json.loads(text), path=path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text + "\n", encoding="utf-8")
+    atomic_write_text(path, text + "\n")
 
 
 # =================================================================================================
@@ -963,8 +968,9 @@ def from_nuscenes_sample(
         info = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise FileFormatError("file not found", path=str(path)) from None
-    except (OSError, ValueError) as exc:
-        raise FileFormatError(f"cannot read JSON: {exc}", path=str(path)) from None
+    except (OSError, ValueError, RecursionError) as exc:
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else exc
+        raise FileFormatError(f"cannot read JSON: {reason}", path=str(path)) from None
 
     def get(obj, key, where):
         if not isinstance(obj, dict) or key not in obj:

@@ -524,3 +524,11 @@ def test_nan_rotation_is_rejected(tmp_path):
     with pytest.raises(uj.UnifiedJsonError, match="4x4 matrix") as e:
         uj._pose(uj._Ctx(str(p)), T, "frames[0].T_world_cam")
     assert e.value.path == str(p) and e.value.json_path == "frames[0].T_world_cam"
+
+
+def test_deeply_nested_json_is_a_typed_error(tmp_path):
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(uj.UnifiedJsonError, match="nested too deeply") as e:
+        uj.read_unified_json(path)
+    assert e.value.path == str(path)
