@@ -86,6 +86,23 @@ def _check_points(x: Array, last: int, name: str) -> Array:
     return x
 
 
+def _bounds(dtype) -> tuple[float, float]:
+    """``(big, small)`` magnitude bounds of ``dtype`` that keep the models' arithmetic finite.
+
+    ``big = max ** (1/4)`` (float32: 1.4e9) bounds inputs and parameters: their squares and the
+    products of a few of them (values and derivatives) stay finite. ``small = max ** (1/16)``
+    (float32: 256, float64: 1.8e19) bounds the normalised coordinates that enter the distortion
+    polynomials (degree 5 to 9) and their Newton inverses. Anything beyond is flagged invalid.
+    """
+    fmax = float(jnp.finfo(dtype).max)
+    return fmax**0.25, fmax**0.0625
+
+
+def _in_range(x: Array, bound: float) -> Array:
+    """``isfinite(x) & (|x| <= bound)`` (False for NaN)."""
+    return jnp.abs(x) <= bound
+
+
 def _safe_sqrt(x: Array, eps: float = 0.0) -> tuple[Array, Array]:
     """``(sqrt(x), x > eps)`` with a finite gradient where ``x <= eps`` (double where)."""
     ok = x > eps
@@ -97,12 +114,32 @@ class _CameraBase:
 
     _fields: ClassVar[tuple[str, ...]]
 
+    _SAFE_PARAMS: ClassVar[dict[str, float]] = {"fx": 1.0, "fy": 1.0}
+
     def __post_init__(self):
         for name in self._fields:
             value = getattr(self, name)
-            if not isinstance(value, jax.Array) and _concrete(value) is not None:
-                value = jnp.asarray(value, dtype=jnp.result_type(float))
-                object.__setattr__(self, name, value)
+            if isinstance(value, jax.Array):
+                if not jnp.issubdtype(value.dtype, jnp.floating) and not jnp.issubdtype(
+                    value.dtype, jnp.integer
+                ):
+                    raise CameraParameterError(
+                        f"{type(self).__name__}.{name} must be a real number, got dtype "
+                        f"{value.dtype}"
+                    )
+                continue
+            try:
+                arr = np.asarray(value)
+            except (TypeError, ValueError) as e:
+                raise CameraParameterError(
+                    f"{type(self).__name__}.{name} must be a real number, got {value!r:.80}"
+                ) from e
+            if arr.dtype.kind not in "iuf":
+                raise CameraParameterError(
+                    f"{type(self).__name__}.{name} must be a real number, got {value!r:.80}"
+                )
+            value = jnp.asarray(arr, dtype=jnp.result_type(float))
+            object.__setattr__(self, name, value)
         self._validate()
 
     # --- pytree protocol: unflattening bypasses __init__ so that jax may build instances
@@ -128,18 +165,40 @@ class _CameraBase:
             out[name] = v
         return out
 
+    def _shapes(self) -> dict[str, tuple[int, ...]]:
+        return {name: tuple(jnp.shape(getattr(self, name))) for name in self._fields}
+
+    def _batch_shape(self) -> tuple[int, ...]:
+        """The broadcast shape of the parameters (static, so also checked under ``jit``)."""
+        shapes = self._shapes()
+        try:
+            return tuple(np.broadcast_shapes(*shapes.values()))
+        except ValueError as e:
+            raise CameraParameterError(
+                f"{type(self).__name__} parameters have incompatible shapes {shapes}"
+            ) from e
+
+    def _check_batch(self, batch: tuple[int, ...], what: str) -> None:
+        """Raises unless the camera batch broadcasts with the batch shape of ``what``."""
+        cam_batch = self._batch_shape()
+        try:
+            np.broadcast_shapes(cam_batch, batch)
+        except ValueError:
+            named = {k: v for k, v in self._shapes().items() if v}
+            desc = ", ".join(
+                f"{type(self).__name__}.{k} of shape {v} (value {getattr(self, k)!s:.60})"
+                for k, v in named.items()
+            )
+            raise CameraParameterError(
+                f"camera parameters {desc} do not broadcast with {what} of batch shape "
+                f"{tuple(batch)}"
+            ) from None
+
     def _validate(self) -> None:
+        self._batch_shape()
         values = self._values()
         if values is None:
             return
-        shapes = {np.shape(v) for v in values.values()}
-        try:
-            np.broadcast_shapes(*shapes)
-        except ValueError as e:
-            raise CameraParameterError(
-                f"{type(self).__name__} parameters have incompatible shapes "
-                f"{ {k: np.shape(v) for k, v in values.items()} }"
-            ) from e
         for name, v in values.items():
             if not np.all(np.isfinite(v)):
                 raise CameraParameterError(f"{type(self).__name__}.{name} must be finite, got {v}")
@@ -164,6 +223,69 @@ class _CameraBase:
         for name in self._fields:
             ok = ok & jnp.isfinite(getattr(self, name))
         return ok
+
+    def _safe(self, dtype) -> tuple[_CameraBase, Array]:
+        """``(camera, ok)``: where the parameters are out of range (``params_valid`` false, or
+        magnitudes beyond `_bounds`) the camera has placeholder parameters (double ``where``:
+        the computation never sees a NaN or an overflowing value, so gradients stay finite)."""
+        big, _ = _bounds(dtype)
+        ok = self.params_valid() & (self.fx >= 1.0 / big) & (self.fy >= 1.0 / big)
+        for name in self._fields:
+            ok = ok & _in_range(getattr(self, name), big)
+        leaves = [
+            jnp.where(ok, getattr(self, f), jnp.asarray(self._SAFE_PARAMS.get(f, 0.0), dtype))
+            for f in self._fields
+        ]
+        return self._tree_unflatten(None, leaves), ok
+
+    def _dtype(self, x: Array):
+        return jnp.result_type(x, *(getattr(self, f) for f in self._fields))
+
+    @staticmethod
+    def _finish(out: Array, valid: Array, ok: Array, placeholder: Array) -> tuple[Array, Array]:
+        """Masks the outputs of sanitised inputs (``ok`` false) with ``placeholder``; any
+        non-finite output left (a last resort: the input bounds prevent it) is masked too."""
+        keep = ok & jnp.all(jnp.isfinite(out), -1)
+        out = jnp.where(keep[..., None], out, placeholder.astype(out.dtype))
+        return out, valid & keep
+
+    def project(self, points_cam: Array) -> tuple[Array, Array]:
+        """Pixels ``(..., 2)`` of camera-frame points ``(..., 3)``; ``(pixels, valid)``.
+
+        Non-finite points or parameters, and magnitudes beyond `_bounds` (float32: 1.4e9),
+        are invalid and get the principal point (of a placeholder camera for bad parameters).
+        """
+        p = _check_points(points_cam, 3, "points_cam")
+        self._check_batch(p.shape[:-1], "points_cam")
+        dtype = self._dtype(p)
+        p = p.astype(dtype)
+        cam, ok = self._safe(dtype)
+        ok = ok & jnp.all(_in_range(p, _bounds(dtype)[0]), -1)
+        p = jnp.where(ok[..., None], p, jnp.asarray([0.0, 0.0, 1.0], dtype))
+        pixels, valid = cam._project(p)
+        return self._finish(pixels, valid, ok, jnp.stack([cam.cx, cam.cy], -1))
+
+    def unproject(self, pixels: Array) -> tuple[Array, Array]:
+        """Unit viewing rays ``(..., 3)`` through ``pixels`` ``(..., 2)``; ``(rays, valid)``.
+
+        Non-finite pixels or parameters and overflowing magnitudes are invalid and get the
+        ray ``(0, 0, 1)``.
+        """
+        uv = _check_points(pixels, 2, "pixels")
+        self._check_batch(uv.shape[:-1], "pixels")
+        dtype = self._dtype(uv)
+        uv = uv.astype(dtype)
+        cam, ok = self._safe(dtype)
+        ok = ok & jnp.all(_in_range(uv, _bounds(dtype)[0]), -1)
+        uv = jnp.where(ok[..., None], uv, jnp.stack([cam.cx, cam.cy], -1))
+        rays, valid = cam._unproject(uv)
+        return self._finish(rays, valid, ok, jnp.asarray([0.0, 0.0, 1.0], dtype))
+
+    def _normalized_bounded(self, pixels: Array, bound: float) -> tuple[Array, Array, Array]:
+        """Normalised coordinates, ``(x, y, ok)``, set to 0 where ``|x|`` or ``|y| > bound``."""
+        x, y = self._normalized_from_pixels(pixels)
+        ok = _in_range(x, bound) & _in_range(y, bound)
+        return jnp.where(ok, x, 0.0), jnp.where(ok, y, 0.0), ok
 
     # --- common helpers -----------------------------------------------------------------
     @property
@@ -304,12 +426,29 @@ class _CameraBase:
           ``(points_cam (..., 3), valid (...))``. For z-depth, rays at or behind the image plane
           (possible with fisheye lenses) are invalid.
         """
-        rays, valid = self.unproject(pixels)
+        if depth_type not in ("z", "radial"):
+            raise ValueError(f"depth_type must be 'z' or 'radial', got {depth_type!r}")
+        uv = _check_points(pixels, 2, "pixels")
+        depth = jnp.asarray(depth)
+        if not jnp.issubdtype(depth.dtype, jnp.floating):
+            depth = depth.astype(jnp.result_type(float))
+        batch = np.broadcast_shapes(uv.shape[:-1], depth.shape)
+        self._check_batch(batch, "pixels and depth")
+        dtype = self._dtype(jnp.result_type(uv, depth))
+        uv, depth = uv.astype(dtype), depth.astype(dtype)
+        cam, ok = self._safe(dtype)
+        big = _bounds(dtype)[0]
+        ok = ok & jnp.all(_in_range(uv, big), -1) & _in_range(depth, big)
+        uv = jnp.where(ok[..., None], uv, jnp.stack([cam.cx, cam.cy], -1))
+        depth = jnp.where(ok, depth, 1.0)
+        points, valid = cam._backproject(uv, depth, depth_type)
+        return self._finish(points, valid, ok, jnp.zeros(3, dtype))
+
+    def _backproject(self, pixels: Array, depth: Array, depth_type: str) -> tuple[Array, Array]:
+        rays, valid = self._unproject(pixels)
         depth = jnp.asarray(depth, rays.dtype)
         if depth_type == "radial":
             return rays * depth[..., None], valid
-        if depth_type != "z":
-            raise ValueError(f"depth_type must be 'z' or 'radial', got {depth_type!r}")
         rz = rays[..., 2]
         ok = rz > 1e-6
         scale = jnp.where(ok, depth / jnp.where(ok, rz, 1.0), 0.0)
@@ -364,33 +503,28 @@ class Pinhole(_CameraBase):
             raise ShapeError(f"P must have shape (..., 3, 4), got {tuple(P.shape)}")
         return cls.from_K(P[..., :3, :3])
 
-    def project(self, points_cam: Array) -> tuple[Array, Array]:
+    def _project(self, p: Array) -> tuple[Array, Array]:
         """Pixels ``(..., 2)`` of ``points_cam`` ``(..., 3)``; valid where ``z > 0``."""
-        p = _check_points(points_cam, 3, "points_cam")
         z = p[..., 2]
         valid = z > _EPS
         z_safe = jnp.where(valid, z, 1.0)
         pixels = self._pixels_from_normalized(p[..., 0] / z_safe, p[..., 1] / z_safe)
         return pixels, valid & self.params_valid()
 
-    def unproject(self, pixels: Array) -> tuple[Array, Array]:
-        """Unit rays ``(..., 3)`` through ``pixels`` ``(..., 2)``; always valid."""
-        uv = _check_points(pixels, 2, "pixels")
-        x, y = self._normalized_from_pixels(uv)
+    def _unproject(self, uv: Array) -> tuple[Array, Array]:
+        """Unit rays ``(..., 3)`` through ``pixels`` ``(..., 2)``; valid unless out of range."""
+        x, y, ok = self._normalized_bounded(uv, _bounds(uv.dtype)[0])
         ray = jnp.stack([x, y, jnp.ones_like(x)], -1)
         ray = ray / jnp.linalg.norm(ray, axis=-1, keepdims=True)
-        return ray, jnp.broadcast_to(self.params_valid(), x.shape)
+        return ray, ok & self.params_valid()
 
-    def backproject(
-        self, pixels: Array, depth: Array, *, depth_type: DepthType = "z"
-    ) -> tuple[Array, Array]:
+    def _backproject(self, uv: Array, depth: Array, depth_type: str) -> tuple[Array, Array]:
         if depth_type != "z":
-            return super().backproject(pixels, depth, depth_type=depth_type)
-        uv = _check_points(pixels, 2, "pixels")
-        x, y = self._normalized_from_pixels(uv)
+            return super()._backproject(uv, depth, depth_type)
+        x, y, ok = self._normalized_bounded(uv, _bounds(uv.dtype)[0])
         depth = jnp.asarray(depth, x.dtype)
         pts = jnp.stack([x * depth, y * depth, jnp.broadcast_to(depth, x.shape)], -1)
-        return pts, jnp.broadcast_to(self.params_valid(), x.shape)
+        return pts, ok & self.params_valid()
 
 
 def translation_from_P(P) -> Array:
@@ -453,8 +587,7 @@ class KannalaBrandt(_CameraBase):
     def _dist(self):
         return self.k1, self.k2, self.k3, self.k4
 
-    def project(self, points_cam: Array) -> tuple[Array, Array]:
-        p = _check_points(points_cam, 3, "points_cam")
+    def _project(self, p: Array) -> tuple[Array, Array]:
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
         r2 = x * x + y * y
         r, off_axis = _safe_sqrt(r2, _EPS * _EPS)
@@ -470,9 +603,8 @@ class KannalaBrandt(_CameraBase):
         )
         return self._pixels_from_normalized(scale * x, scale * y), valid & self.params_valid()
 
-    def unproject(self, pixels: Array) -> tuple[Array, Array]:
-        uv = _check_points(pixels, 2, "pixels")
-        xd, yd = self._normalized_from_pixels(uv)
+    def _unproject(self, uv: Array) -> tuple[Array, Array]:
+        xd, yd, in_range = self._normalized_bounded(uv, _bounds(uv.dtype)[1])
         theta_d, off_axis = _safe_sqrt(xd * xd + yd * yd, _EPS * _EPS)
         theta_d = jnp.where(off_axis, theta_d, 0.0)
         dist = self._dist()
@@ -485,12 +617,13 @@ class KannalaBrandt(_CameraBase):
                 return t - f(t) / _safe_denominator(_kb_dpoly(t, *dist))
 
             t = jax.lax.fori_loop(0, _NEWTON_STEPS, step, theta0)
-            return jnp.clip(t, 0.0, math.pi)
+            # A diverged iteration (non-monotonic polynomial) is caught by `converged`.
+            return jnp.where(jnp.isfinite(t), jnp.clip(t, 0.0, math.pi), 0.0)
 
         theta = jax.lax.custom_root(residual, theta_d, newton, _scalar_newton_solve)
         converged = jnp.abs(residual(theta)) <= 1e-6 * (1.0 + theta_d)
         valid = converged & (_kb_dpoly(theta, *dist) > 0) & (theta < math.pi)
-        valid = valid & self.params_valid()
+        valid = valid & in_range & self.params_valid()
         # sin(theta) / theta_d -> 1 at the principal point (theta ~ theta_d there).
         s = jnp.where(off_axis, jnp.sin(theta) / jnp.where(off_axis, theta_d, 1.0), 1.0)
         ray = jnp.stack([s * xd, s * yd, jnp.cos(theta)], -1)
@@ -553,6 +686,8 @@ class MeiUnified(_CameraBase):
     p1: Any = 0.0
     p2: Any = 0.0
 
+    _SAFE_PARAMS: ClassVar[dict[str, float]] = {"fx": 1.0, "fy": 1.0, "xi": 1.0}
+
     def _validate_model(self, values):
         if np.any(values["xi"] < 0):
             raise CameraParameterError(f"MeiUnified.xi must be >= 0, got {values['xi']}")
@@ -586,15 +721,19 @@ class MeiUnified(_CameraBase):
     def _dist(self):
         return self.k1, self.k2, self.p1, self.p2
 
-    def project(self, points_cam: Array) -> tuple[Array, Array]:
-        p = _check_points(points_cam, 3, "points_cam")
+    def _project(self, p: Array) -> tuple[Array, Array]:
         norm, nonzero = _safe_sqrt(jnp.sum(p * p, -1), _EPS * _EPS)
         s = p / jnp.where(nonzero, norm, 1.0)[..., None]
         denom = s[..., 2] + self.xi
         valid = nonzero & (s[..., 2] > -self._w()) & (denom > 1e-9) & self.params_valid()
         denom = jnp.where(valid, denom, 1.0)
-        xd, yd = _radtan(s[..., 0] / denom, s[..., 1] / denom, *self._dist())
-        return self._pixels_from_normalized(xd, yd), valid
+        mx, my = s[..., 0] / denom, s[..., 1] / denom
+        # Beyond this the distortion polynomial overflows (float32: |m| > 256, ~1e5 px).
+        bound = _bounds(p.dtype)[1]
+        m_ok = _in_range(mx, bound) & _in_range(my, bound)
+        mx, my = jnp.where(m_ok, mx, 0.0), jnp.where(m_ok, my, 0.0)
+        xd, yd = _radtan(mx, my, *self._dist())
+        return self._pixels_from_normalized(xd, yd), valid & m_ok
 
     def undistort(self, xd: Array, yd: Array) -> tuple[Array, Array, Array]:
         """Invert the radial-tangential distortion (Newton, implicit gradients).
@@ -617,7 +756,10 @@ class MeiUnified(_CameraBase):
                 dx, dy = _solve2(a, b, c, d, r[..., 0], r[..., 1])
                 return m - jnp.stack([dx, dy], -1)
 
-            return jax.lax.fori_loop(0, _NEWTON_STEPS, step, m0)
+            m = jax.lax.fori_loop(0, _NEWTON_STEPS, step, m0)
+            # A diverged iteration is caught by `converged`; keep the value finite.
+            bound = _bounds(m.dtype)[1]
+            return jnp.where(jnp.all(_in_range(m, bound), -1, keepdims=True), m, 0.0)
 
         def tangent_solve(g, y):
             e0 = jnp.zeros_like(y).at[..., 0].set(1.0)
@@ -630,16 +772,15 @@ class MeiUnified(_CameraBase):
         err = jnp.max(jnp.abs(residual(m)), -1)
         return m[..., 0], m[..., 1], err <= 1e-7 * (1.0 + jnp.max(jnp.abs(target), -1))
 
-    def unproject(self, pixels: Array) -> tuple[Array, Array]:
-        uv = _check_points(pixels, 2, "pixels")
-        xd, yd = self._normalized_from_pixels(uv)
+    def _unproject(self, uv: Array) -> tuple[Array, Array]:
+        xd, yd, in_range = self._normalized_bounded(uv, _bounds(uv.dtype)[1])
         x, y, converged = self.undistort(xd, yd)
         r2 = x * x + y * y
         disc = 1.0 + (1.0 - self.xi * self.xi) * r2
         root, inside = _safe_sqrt(disc, 0.0)
         factor = (self.xi + root) / (1.0 + r2)
         ray = jnp.stack([factor * x, factor * y, factor - self.xi], -1)
-        valid = converged & inside & (ray[..., 2] > -self._w()) & self.params_valid()
+        valid = converged & inside & in_range & (ray[..., 2] > -self._w()) & self.params_valid()
         return ray, valid
 
 
