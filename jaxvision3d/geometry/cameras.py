@@ -830,38 +830,94 @@ def kannala_brandt_from_mei(
     return kb, err
 
 
+_KITTI360_KEYS = {  # yaml key -> MeiUnified field
+    "gamma1": "fx",
+    "gamma2": "fy",
+    "u0": "cx",
+    "v0": "cy",
+    "xi": "xi",
+    "k1": "k1",
+    "k2": "k2",
+    "p1": "p1",
+    "p2": "p2",
+}
+
+
 def read_kitti360_yaml(path) -> tuple[MeiUnified, tuple[int, int]]:
     """Parse a KITTI-360 ``image_0x.yaml``; returns ``(camera, (height, width))``.
 
+    The file is read strictly: it must be text (UTF-8, no NUL bytes), every key may appear
+    once, every required key (``gamma1 gamma2 u0 v0 xi k1 k2 p1 p2 image_width image_height``)
+    must be present with a complete value, and the file must end with a newline -- a file cut
+    short (a copy or download interrupted mid-number, ``v0: 7.0`` for ``705.76...``) has no
+    final newline, and its last value cannot be trusted.
+
     Raises:
-      CalibrationError: naming the file and line for a missing file, an unparsable value, a
-        model other than MEI, or a missing key.
+      CalibrationError: naming the file and line for a missing or unreadable file, a binary or
+        truncated file, an unparsable or duplicate entry, a non-positive image size, a model
+        other than MEI, a missing key (the line is the end of the file) or a parameter out of
+        the model's range.
     """
     path = pathlib.Path(path)
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except OSError as e:
         raise CalibrationError(f"cannot read calibration: {e.strerror}", path=path) from e
+
+    def line_of(offset: int) -> int:
+        return data.count(b"\n", 0, offset) + 1
+
+    # Binary data: a NUL byte or bytes that are not UTF-8, whichever comes first.
+    nul = data.find(b"\x00")
+    try:
+        text = data.decode("utf-8")
+        bad, reason = -1, ""
+    except UnicodeDecodeError as e:
+        bad, reason = e.start, f"not UTF-8 text ({e.reason} at byte {e.start})"
+    if nul >= 0 and (bad < 0 or nul < bad):
+        bad, reason = nul, f"a NUL byte at byte {nul}"
+    if bad >= 0:
+        raise CalibrationError(
+            f"binary data, not a YAML calibration: {reason}", path=path, line=line_of(bad)
+        )
+    lines = text.split("\n")
+    n_lines = len(lines) - 1 if text.endswith("\n") else len(lines)
+    if not text.strip():
+        raise CalibrationError("empty calibration file", path=path, line=1)
+    if not text.endswith("\n"):
+        raise CalibrationError(
+            f"file truncated: the last line {lines[-1]!r} has no final newline",
+            path=path,
+            line=n_lines,
+        )
     values: dict[str, tuple[str, int]] = {}
-    for i, raw in enumerate(text.splitlines(), start=1):
+    seen: dict[str, int] = {}
+    for i, raw in enumerate(lines[:n_lines], start=1):
         line = raw.split("#", 1)[0].rstrip()
         if not line.strip() or line.startswith("%") or line.strip() == "---":
             continue
         m = re.fullmatch(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*:\s*(.*)", line)
         if m is None:
             raise CalibrationError(f"cannot parse line {raw!r}", path=path, line=i)
+        key = m.group(1)
+        if key in seen:
+            raise CalibrationError(
+                f"duplicate key {key!r} (first on line {seen[key]})", path=path, line=i
+            )
+        seen[key] = i
         if m.group(2):
-            values[m.group(1)] = (m.group(2).strip(), i)
+            values[key] = (m.group(2).strip(), i)
 
     def get(key: str, kind=float):
         if key not in values:
-            raise CalibrationError(f"missing key {key!r}", path=path)
+            raise CalibrationError(f"missing key {key!r}", path=path, line=n_lines)
         text_value, line = values[key]
         try:
             v = kind(text_value)
         except ValueError as e:
+            what = "an integer" if kind is int else "a number"
             raise CalibrationError(
-                f"{key}: not a number: {text_value!r}", path=path, line=line
+                f"{key}: not {what}: {text_value!r}", path=path, line=line
             ) from e
         if kind is float and not math.isfinite(v):
             raise CalibrationError(f"{key}: not finite: {text_value!r}", path=path, line=line)
@@ -872,22 +928,28 @@ def read_kitti360_yaml(path) -> tuple[MeiUnified, tuple[int, int]]:
         raise CalibrationError(
             f"model_type {model!r} is not MEI", path=path, line=values["model_type"][1]
         )
+    params = {field: get(key) for key, field in _KITTI360_KEYS.items()}
     try:
-        cam = MeiUnified(
-            get("gamma1"),
-            get("gamma2"),
-            get("u0"),
-            get("v0"),
-            get("xi"),
-            get("k1"),
-            get("k2"),
-            get("p1"),
-            get("p2"),
-        )
+        cam = MeiUnified(**params)
     except CameraParameterError as e:
-        raise CalibrationError(str(e), path=path) from e
-    size = (int(get("image_height", int)), int(get("image_width", int)))
-    return cam, size
+        message = str(e)
+        line = None
+        for key, field in _KITTI360_KEYS.items():
+            if f"MeiUnified.{field} " in message:
+                line = values[key][1]
+                break
+        raise CalibrationError(message, path=path, line=line) from e
+    size = []
+    for key in ("image_height", "image_width"):
+        v = get(key, int)
+        if v <= 0:
+            raise CalibrationError(
+                f"{key}: must be a positive number of pixels, got {v}",
+                path=path,
+                line=values[key][1],
+            )
+        size.append(v)
+    return cam, (size[0], size[1])
 
 
 Camera = Pinhole | KannalaBrandt | MeiUnified

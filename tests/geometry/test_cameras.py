@@ -494,3 +494,54 @@ def test_kannala_brandt_fitted_to_mei_projects_like_it():
     assert float(jnp.max(jnp.linalg.norm(uv_mei - uv_kb, axis=-1))) < 0.5
     # A camera at rest on the axis maps to the principal point in both.
     np.testing.assert_allclose(np.asarray(uv_kb[:, 0]), [[716.0, 705.7]] * 16, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- corrupted yaml
+def _write_real_yaml(tmp_path, data_dir):
+    """The KITTI-360 image_02.yaml rebuilt from the official values in the shared sample (the
+    original file is not in the shared data, see PROVENANCE.md)."""
+    path = tmp_path / "image_02.yaml"
+    path.write_text(KITTI360_YAML.format(**_kitti360_values(data_dir)))
+    return path
+
+
+def test_kitti360_yaml_corruptions_are_calibration_errors(tmp_path, data_dir):
+    real = _write_real_yaml(tmp_path, data_dir)
+    text = real.read_text()
+    with jax.enable_x64(True):
+        cam, size = C.read_kitti360_yaml(real)
+    assert size == (1400, 1400)
+    assert float(cam.cy) == _kitti360_values(data_dir)["v0"]
+
+    def check(name, content, pattern):
+        p = tmp_path / name
+        if isinstance(content, bytes):
+            p.write_bytes(content)
+        else:
+            p.write_text(content)
+        with pytest.raises(CalibrationError, match=pattern) as info:
+            C.read_kitti360_yaml(p)
+        assert info.value.path == str(p) and info.value.line is not None, str(info.value)
+        return info.value
+
+    # Truncated in the middle of the last number: "v0: 7.0" instead of 705.76...
+    cut = text.index("v0: ") + len("v0: 7.0")
+    e = check("truncated.yaml", text[:cut], r"truncated.yaml:18: .*truncated")
+    assert e.line == 18
+    # Truncated before the last key: the missing key is named.
+    check("short.yaml", text[: text.index("   v0:")], r"short.yaml:\d+: .*missing key 'v0'")
+    # A duplicate key is not silently overridden.
+    dup = text.replace("   k1:", "   xi: 1.5\n   k1:")
+    check("dup.yaml", dup, r"dup.yaml:10: duplicate key 'xi' \(first on line 8\)")
+    # Image sizes must be positive integers.
+    for bad in ("0", "-5", "12.5", "abc"):
+        check(
+            f"width{bad}.yaml",
+            text.replace("image_width: 1400", f"image_width: {bad}"),
+            r":5: image_width",
+        )
+    # Binary garbage is a CalibrationError, not a UnicodeDecodeError.
+    check("binary.yaml", b"%YAML:1.0\n---\n\x89PNG\r\n\x1a\n\xff\xfe\x00\x00", r"binary.yaml:3: ")
+    check("nul.yaml", text.encode().replace(b"model_type", b"mo\x00del_type"), r"nul.yaml:3: ")
+    # Out-of-range parameters name their line.
+    check("neg.yaml", text.replace("xi: 2.", "xi: -2."), r"neg.yaml:8: .*xi must be >= 0")
