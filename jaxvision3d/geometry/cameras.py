@@ -22,7 +22,12 @@ Conventions and guarantees:
   from the implicit function theorem, not from unrolling the iterations.
 * Construction with concrete values checks the parameters eagerly and raises
   :class:`~jaxvision3d.errors.CameraParameterError` naming the offending value. Under ``jit`` the
-  checks cannot run; out-of-range parameters then mark the outputs invalid.
+  value checks cannot run (shapes, being static, are still checked); out-of-range parameters then
+  mark the outputs invalid.
+* Non-finite inputs (points, pixels, depths) or parameters, and magnitudes that would overflow
+  the arithmetic (float32: beyond ~1.4e9), are ``valid=False`` with finite placeholder outputs
+  and finite gradients: they are replaced by safe values before the computation and the outputs
+  are masked after (double ``where``); valid outputs are unchanged bit for bit.
 
 References: OpenCV ``cv::fisheye`` (Kannala-Brandt, ``theta_d = theta (1 + k1 theta^2 + ... +
 k4 theta^8)``); Mei & Rives, "Single View Point Omnidirectional Camera Calibration from Planar
