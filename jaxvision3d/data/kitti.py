@@ -23,8 +23,9 @@ Text hygiene, the same for label / result, calibration and split files: a UTF-8 
 at the very start of the file is stripped with a ``warnings.warn`` naming the file (editors on
 Windows write one; it changes no value). Any other Unicode format character (category ``Cf``:
 BOM elsewhere, zero-width space / joiner, soft hyphen, direction marks, ...) anywhere in a line is
-an error, as are control characters, and so is a carriage return that does not end a ``\r\n``
-pair (old Mac "CR" line endings would otherwise run all lines together).
+an error, as are control characters and whitespace other than space and tab (a no-break space,
+U+00A0, would become part of a class name), and so is a carriage return that does not end a
+``\r\n`` pair (old Mac "CR" line endings would otherwise run all lines together).
 
 Field ranges of label / result lines: ``truncated`` in [0, 1] or exactly ``-1`` (DontCare and
 result files), ``occluded`` in {-1, 0, 1, 2, 3}, dimensions all positive or the ``-1 -1 -1``
@@ -99,8 +100,9 @@ def _checked_lines(text: str, path: PathLike | None, error: type[FileFormatError
     ``\r``; blank lines are skipped.
 
     A leading byte-order mark is stripped with a warning naming the file. Raises ``error`` at the
-    line for a bare ``\r`` (CR line endings), a Unicode format character (``Cf``) or a control
-    character (``Cc``, tab excepted).
+    line for a bare ``\r`` (CR line endings), a Unicode format character (``Cf``), a control
+    character (``Cc``, tab excepted) or whitespace other than space and tab (a no-break space
+    would otherwise glue itself to a class name).
     """
     if text.startswith(_BOM):
         warnings.warn(
@@ -120,8 +122,9 @@ def _checked_lines(text: str, path: PathLike | None, error: type[FileFormatError
             )
         for ch in body:
             cat = unicodedata.category(ch)
-            if cat == "Cf" or (cat == "Cc" and ch != "\t"):
-                kind = "format" if cat == "Cf" else "control"
+            odd_space = ch.isspace() and ch not in " \t"  # no-break space, em space, ...
+            if cat == "Cf" or (cat == "Cc" and ch != "\t") or odd_space:
+                kind = {"Cf": "format", "Cc": "control"}.get(cat, "whitespace")
                 raise error(
                     f"{kind} character U+{ord(ch):04X} ({unicodedata.name(ch, 'unnamed')}) in "
                     f"line {body!r}",

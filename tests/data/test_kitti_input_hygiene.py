@@ -306,3 +306,13 @@ def test_property_calib_parser(text):
         m = getattr(calib, key)
         assert m.shape == (3, 4) and np.all(np.isfinite(m))
     assert calib.R0_rect.shape == (3, 3) and np.all(np.isfinite(calib.R0_rect))
+
+
+def test_no_break_space_is_rejected_at_its_line(tmp_path):
+    """Found by the property test: U+00A0 before a class name made it '\\xa0Car' (dropped)."""
+    path = tmp_path / "000000.txt"
+    line = "Car 0.00 0 1.79 343.60 183.17 496.91 295.04 1.50 1.60 3.90 -3.00 1.70 12.00 1.55"
+    path.write_text(line + "\n\xa0" + line + "\n", encoding="utf-8")
+    with pytest.raises(LabelError, match="U\\+00A0") as e:
+        kitti.read_label_file(path)
+    assert e.value.line == 2
