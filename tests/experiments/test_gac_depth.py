@@ -1,0 +1,28 @@
+"""The GAC U-Net depth experiment: smoke preset end to end, resuming from a checkpoint."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments import gac_depth
+
+
+@pytest.mark.slow
+def test_gac_depth_smoke_trains_resumes_and_evaluates(tmp_path):
+    config = gac_depth.get_config("smoke")
+    config.data.cache_dir = str(tmp_path / "data")
+    workdir = tmp_path / "run"
+    first = gac_depth.train_and_evaluate(config, str(workdir))
+    assert first["train/steps"] == 2
+    assert "kitti_devkit/rmse" in first and first["depth/num_images"] >= 1
+
+    config.train.num_steps = 3  # the same run, longer: continues from the checkpoint
+    second = gac_depth.train_and_evaluate(config, str(workdir))
+    assert second["train/steps"] == 3
+    steps = [json.loads(line)["step"] for line in (workdir / "metrics.jsonl").open()]
+    assert steps == [1, 2, 3]
+    val_ids = gac_depth.dataset_splits(config)[2]
+    assert len(list((workdir / "predictions").glob("*.png"))) == len(val_ids)
+    assert list((workdir / "figures").glob("*.png"))
