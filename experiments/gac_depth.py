@@ -31,6 +31,7 @@ deformable=False``.
 
 from __future__ import annotations
 
+import functools
 import pathlib
 import time
 
@@ -129,6 +130,8 @@ PRESETS: dict[str, dict] = {
         "data.mirror": False,
         "model.backbone": "tiny",
         "model.width": 8,
+        # GAC and DCNv2 are covered by tests/models; here they would double the compile time
+        "model.deformable": False,
         "optim.t_max": 3,
         "optim.warmup": 0,
         "train.num_steps": 2,
@@ -274,7 +277,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     model = depth_unet.make_model(cfg)
     key = jax.random.key(cfg.seed)
     sample = depth_unet.device_batch(loader.get_batch(0, 0))
-    variables = model.init(jax.random.fold_in(key, 1), sample["image"], sample["P2"], train=False)
+    init = jax.jit(functools.partial(model.init, train=False))  # one compile, not one per op
+    variables = init(jax.random.fold_in(key, 1), sample["image"], sample["P2"])
     tx, schedule = optimizers.make_optimizer(cfg.optim, steps_per_epoch=steps_per_epoch)
     state = state_lib.create_train_state(variables, tx)
     loss_fn = depth_unet.make_loss_fn(cfg, model, prior["prior_mean"])
