@@ -6,7 +6,7 @@ multi-scale SILog (`jaxvision3d.depth_unet`; the reference's visualDet3D ``MonoD
 
 Commands::
 
-    # the embedded synthetic world (generated and cached on first use), CPU, about 12 min
+    # the embedded synthetic world (generated and cached on first use), CPU, ~10 min (estimated)
     python -m experiments.gac_depth --config=experiments/gac_depth.py:demo --workdir=runs/gac_depth
     # LiDAR-like (64-row) training targets instead of dense depth:
     python -m experiments.gac_depth --config=experiments/gac_depth.py:demo \\
@@ -101,14 +101,17 @@ def base_config() -> ml_collections.ConfigDict:
         grad_clip_norm=1.0,
         schedule="cosine",
         unit="steps",
-        t_max=300,
+        t_max=500,
         eta_min=1e-5,
         warmup=20,
     )
     c.train = ml_collections.ConfigDict()
-    c.train.num_steps = 300  # 0: epochs x steps per epoch
+    # Budget: a demo step (batch 8, 96x320, ResNet-34 width 16, GAC + DCNv2) measured 0.78 s on
+    # 2 shared CPU cores (load ~3), plus ~70 s of init + step compilation: 500 steps ~ 7.5 min;
+    # with data generation, the prior and the evaluation about 9-10 min (not yet run end to end).
+    c.train.num_steps = 500  # 0: epochs x steps per epoch
     c.train.epochs = 8
-    c.train.ckpt_every = 100
+    c.train.ckpt_every = 250
     c.train.log_every = 20
 
     c.eval = ml_collections.ConfigDict()
