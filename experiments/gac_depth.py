@@ -8,9 +8,9 @@ Commands::
 
     # the embedded synthetic world (generated and cached on first use), CPU, ~10 min (estimated)
     python -m experiments.gac_depth --config=experiments/gac_depth.py:demo --workdir=runs/gac_depth
-    # LiDAR-like (64-row) training targets instead of dense depth:
+    # dense training targets instead of the LiDAR-like (64-row) scan:
     python -m experiments.gac_depth --config=experiments/gac_depth.py:demo \\
-        --config.data.sparse=velodyne --workdir=runs/gac_depth_sparse
+        --config.data.sparse= --workdir=runs/gac_depth_dense
     # the paper settings (a KITTI object-layout folder: training/{image_2,calib,depth_2} with the
     # depth-completion ground truth as uint16 PNGs (x 256) in depth_2, ImageSets/{train,val}.txt)
     python -m experiments.gac_depth --config=experiments/gac_depth.py:kitti \\
@@ -77,7 +77,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.input_size = (96, 320)
     c.data.resize = False  # False: bottom crop + width crop (reference); True: stretch
     c.data.mirror = True
-    c.data.sparse = ""  # "velodyne": LiDAR-like training targets (the projected scan)
+    # "velodyne" (demo, as the thesis trains on LiDAR): training targets are the projected
+    # 64-row synthetic scan; "": dense depth. Evaluation always uses the dense depth.
+    c.data.sparse = "velodyne"
     c.data.batch_size = 8
     c.data.num_workers = 2
 
@@ -148,6 +150,7 @@ PRESETS: dict[str, dict] = {
     # The reference's KITTI settings (visualDet3D MonoDepth config).
     "kitti": {
         "data.kind": "kitti",
+        "data.sparse": "",  # depth_2 holds the depth-completion ground truth (already LiDAR)
         "data.num_frames": 0,
         "data.input_size": (352, 1216),
         "model.width": 64,
