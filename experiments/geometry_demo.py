@@ -34,7 +34,7 @@ import ml_collections
 import numpy as np
 
 from experiments import common
-from jaxvision3d import viz
+from jaxvision3d import io, viz
 from jaxvision3d.data import kitti, kitti_odometry
 from jaxvision3d.geometry import boxes3d, cameras, iou, warp
 
@@ -55,17 +55,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     return c
 
 
-def _rgb(path: pathlib.Path) -> np.ndarray:
-    image = cv2.imread(str(path))
-    if image is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
-def _save(path: pathlib.Path, rgb: np.ndarray) -> None:
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-
-
 def kitti_boxes(data: pathlib.Path, frames, figures: pathlib.Path) -> dict:
     """Project LiDAR and labelled boxes; IoU of projected 3D boxes with the labelled 2D boxes."""
     root = data / "kitti_object" / "training"
@@ -73,7 +62,7 @@ def kitti_boxes(data: pathlib.Path, frames, figures: pathlib.Path) -> dict:
     for frame in frames:
         calib = kitti.read_calib_file(root / "calib" / f"{frame}.txt")
         labels = kitti.read_label_file(root / "label_2" / f"{frame}.txt")
-        image = _rgb(root / "image_2" / f"{frame}.png")
+        image = io.read_image(root / "image_2" / f"{frame}.png")
         h, w = image.shape[:2]
         keep = labels.name != "DontCare"
         boxes = np.concatenate([labels.location, labels.dimensions, labels.rotation_y[:, None]], 1)[
@@ -93,9 +82,9 @@ def kitti_boxes(data: pathlib.Path, frames, figures: pathlib.Path) -> dict:
             colors = viz.colorize_depth(pts[ok, 2][None], max_depth=60.0)[0]
             for (u, v), c in zip(np.round(np.asarray(pix)[ok]).astype(int), colors, strict=True):
                 cv2.circle(image, (int(u), int(v)), 1, tuple(int(x) for x in c), -1)
-            _save(figures / f"kitti_{frame}_bev.png", viz.bev_image(pts[ok], [boxes]))
+            io.write_image(figures / f"kitti_{frame}_bev.png", viz.bev_image(pts[ok], [boxes]))
         drawn = viz.draw_boxes3d(image, calib.P2, boxes, labels=list(labels.name[keep]))
-        _save(figures / f"kitti_{frame}_boxes.png", drawn)
+        io.write_image(figures / f"kitti_{frame}_boxes.png", drawn)
     return {"kitti/box_projection_mean_iou": float(np.mean(ious)), "kitti/num_boxes": len(ious)}
 
 
@@ -103,7 +92,7 @@ def fisheye(data: pathlib.Path, figures: pathlib.Path) -> dict:
     """Mei model on the KITTI-360 frame: ray grid figure and LiDAR round trip."""
     folder = data / "kitti360_fisheye"
     p = json.loads((folder / "kitti360_sample.json").read_text())["cam_params"]
-    image = _rgb(folder / "kitti360_rgb.png")
+    image = io.read_image(folder / "kitti360_rgb.png")
     lines = []
     for lon in np.radians(np.arange(-180, 180, 15)):
         th = np.radians(np.linspace(0, 120, 300))
@@ -115,7 +104,7 @@ def fisheye(data: pathlib.Path, figures: pathlib.Path) -> dict:
                 [np.sin(lat) * np.cos(ph), np.sin(lat) * np.sin(ph), np.full(300, np.cos(lat))], 1
             )
         )
-    depth = cv2.imread(str(folder / "kitti360_depth.png"), cv2.IMREAD_UNCHANGED) / 256.0
+    depth = io.read_depth_png(folder / "kitti360_depth.png")
     v, u = np.nonzero(depth > 0)
     with jax.enable_x64(True):
         cam = cameras.MeiUnified(
@@ -134,8 +123,8 @@ def fisheye(data: pathlib.Path, figures: pathlib.Path) -> dict:
         color=(255, 255, 0),
         thickness=2,
     )
-    _save(figures / "kitti360_fisheye_rays.png", grid)
-    _save(figures / "kitti360_fisheye_lidar_bev.png", viz.bev_image(np.asarray(pts)[ok]))
+    io.write_image(figures / "kitti360_fisheye_rays.png", grid)
+    io.write_image(figures / "kitti360_fisheye_lidar_bev.png", viz.bev_image(np.asarray(pts)[ok]))
     return {
         "kitti360/lidar_pixels": int(len(pix)),
         "kitti360/valid_rays_fraction": float(ok.mean()),
@@ -185,7 +174,7 @@ def photometric(data: pathlib.Path, frame: int, downscale: int, figures: pathlib
         ]
         for m in maps
     ]
-    _save(figures / "odometry_warp_error.png", np.concatenate(panel, 0))
+    io.write_image(figures / "odometry_warp_error.png", np.concatenate(panel, 0))
     return results
 
 
