@@ -11,10 +11,18 @@ Commands::
     # dense training targets instead of the LiDAR-like (64-row) scan:
     python -m experiments.gac_depth --config=experiments/gac_depth.py:demo \\
         --config.data.sparse= --workdir=runs/gac_depth_dense
-    # the paper settings (a KITTI object-layout folder: training/{image_2,calib,depth_2} with the
-    # depth-completion ground truth as uint16 PNGs (x 256) in depth_2, ImageSets/{train,val}.txt)
+    # the paper settings on the official KITTI depth completion layout: data.root holds
+    # data_depth_annotated/{train,val}/<drive>/proj_depth/groundtruth/image_02/*.png (and
+    # depth_selection/ for --config.data.val_set=selection), data.raw_root the KITTI raw drives
+    # (<date>/<drive>/image_02/data/*.png, <date>/calib_cam_to_cam.txt)
     python -m experiments.gac_depth --config=experiments/gac_depth.py:kitti \\
-        --config.data.root=/data/kitti_depth_object_layout --workdir=runs/gac_depth_kitti
+        --config.data.root=/data/kitti_depth --config.data.raw_root=/data/kitti_raw \\
+        --workdir=runs/gac_depth_kitti
+    # or a KITTI object-layout folder (training/{image_2,calib,depth_2} with the ground truth as
+    # uint16 PNGs (x 256) in depth_2, ImageSets/{train,val}.txt):
+    python -m experiments.gac_depth --config=experiments/gac_depth.py:kitti \\
+        --config.data.kind=kitti_object --config.data.root=/data/kitti_depth_object_layout \\
+        --workdir=runs/gac_depth_kitti_object
 
 Rerunning resumes from the latest checkpoint. The run ends with ``metrics.json``: the KITTI depth
 devkit metrics (`jaxvision3d.eval.depth`, ``protocol="devkit"``) on the validation split against
@@ -65,8 +73,16 @@ def base_config() -> ml_collections.ConfigDict:
     c.resume = ""
 
     c.data = ml_collections.ConfigDict()
-    c.data.kind = "synthetic"  # or "kitti" (an object-layout folder with depth_2)
+    # "synthetic", "kitti_object" (an object-layout folder with depth_2; "kitti" is the same) or
+    # "kitti_depth_completion" (the official layout under data.root, images and calibrations
+    # from the KITTI raw drives under data.raw_root)
+    c.data.kind = "synthetic"
     c.data.root = ""
+    c.data.raw_root = ""
+    c.data.cameras = ("image_02",)  # kitti_depth_completion: ("image_02", "image_03") for both
+    # kitti_depth_completion evaluation: "val" (the val drives) or "selection" (the benchmark's
+    # 1000 frames of depth_selection/val_selection_cropped)
+    c.data.val_set = "val"
     c.data.cache_dir = str(DATA_CACHE)
     c.data.num_frames = 400
     c.data.val_fraction = 0.1
@@ -149,8 +165,8 @@ PRESETS: dict[str, dict] = {
     "demo": {},
     # The reference's KITTI settings (visualDet3D MonoDepth config).
     "kitti": {
-        "data.kind": "kitti",
-        "data.sparse": "",  # depth_2 holds the depth-completion ground truth (already LiDAR)
+        "data.kind": "kitti_depth_completion",
+        "data.sparse": "",  # the depth-completion ground truth (already LiDAR)
         "data.num_frames": 0,
         "data.input_size": (352, 1216),
         "model.width": 64,
@@ -196,13 +212,50 @@ def synthetic_root(cfg) -> pathlib.Path:
     return root
 
 
+DATA_KINDS = ("synthetic", "kitti_object", "kitti", "kitti_depth_completion")
+
+
 def dataset_splits(cfg):
+    """Object layouts (``synthetic``, ``kitti_object``): ``(training folder, train ids, val
+    ids)``."""
+    if cfg.data.kind not in ("synthetic", "kitti_object", "kitti"):
+        raise ValueError(f"dataset_splits: an object-layout data.kind, got {cfg.data.kind!r}")
     root = synthetic_root(cfg) if cfg.data.kind == "synthetic" else pathlib.Path(cfg.data.root)
     if not (root / "training").is_dir():
         raise FileNotFoundError(f"{root}: expected a KITTI object-layout folder with training/")
     train_split = cfg.data.train_split or root / "ImageSets" / "train.txt"
     val_split = cfg.data.val_split or root / "ImageSets" / "val.txt"
     return root / "training", kitti.read_split_file(train_split), kitti.read_split_file(val_split)
+
+
+def make_datasets(cfg):
+    """``(train set, val set)`` for ``data.kind`` (`DATA_KINDS`): `depth_unet.DepthDataset` on
+    an object layout, `depth_unet.KittiDepthCompletion` (``data.cameras``) on the depth
+    completion layout, evaluated on its val drives or (``data.val_set="selection"``)
+    `depth_unet.KittiDepthSelection`."""
+    kind = cfg.data.kind
+    if kind not in DATA_KINDS:
+        raise ValueError(f"data.kind must be one of {DATA_KINDS}, got {kind!r}")
+    if kind != "kitti_depth_completion":
+        folder, train_ids, val_ids = dataset_splits(cfg)
+        return (
+            depth_unet.make_dataset(cfg, folder, train_ids, train=True),
+            depth_unet.make_dataset(cfg, folder, val_ids, train=False),
+        )
+    if cfg.data.sparse:
+        raise ValueError("data.sparse must be '' on kitti_depth_completion (the ground truth)")
+    if not cfg.data.root or not cfg.data.raw_root:
+        raise ValueError("kitti_depth_completion needs data.root and data.raw_root")
+    root, raw_root, cameras = cfg.data.root, cfg.data.raw_root, tuple(cfg.data.cameras)
+    train_set = depth_unet.KittiDepthCompletion(root, raw_root, "train", cameras=cameras)
+    if cfg.data.val_set == "selection":
+        folder = pathlib.Path(root) / "depth_selection" / "val_selection_cropped"
+        val_set = depth_unet.KittiDepthSelection(folder)
+    elif cfg.data.val_set == "val":
+        val_set = depth_unet.KittiDepthCompletion(root, raw_root, "val", cameras=cameras)
+    else:
+        raise ValueError(f"data.val_set must be 'val' or 'selection', got {cfg.data.val_set!r}")
+    return train_set, val_set
 
 
 # =================================================================================================
@@ -263,8 +316,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     wd = pathlib.Path(workdir)
     dirs = common.workdir_layout(wd)
     t_start = time.perf_counter()
-    folder, train_ids, val_ids = dataset_splits(cfg)
-    train_set = depth_unet.make_dataset(cfg, folder, train_ids, train=True)
+    train_set, val_set = make_datasets(cfg)
     prior = depth_unet.compute_prior(
         cfg, train_set, depth_unet.make_transforms(cfg, train=False), wd
     )
@@ -304,7 +356,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
 
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     predict = depth_unet.make_predict_fn(cfg, model, prior["prior_mean"])
-    val_set = depth_unet.make_dataset(cfg, folder, val_ids, train=False)
     metrics = evaluate(cfg, predict, variables, [val_set[i] for i in range(len(val_set))], dirs)
     metrics = {k: float(v) for k, v in metrics.items()}
     real = pathlib.Path(cfg.eval.real_kitti_depth) if cfg.eval.real_kitti_depth else None

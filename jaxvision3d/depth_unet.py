@@ -10,7 +10,10 @@ reference's visualDet3D ``MonoDepth``, PORTING_NOTES §2.2), from the experiment
   ``depth_2`` uint16 PNGs, depth x 256) with dense depth (the synthetic world) or, with
   ``sparse="velodyne"``, a LiDAR-like target: the ``velodyne`` scan projected into image 2
   (`lidar_depth_map`; the synthetic LiDAR samples 64 beam rows); `kitti_depth_sample` reads the
-  project's real KITTI depth-completion sample;
+  project's real KITTI depth-completion sample; `KittiDepthCompletion` / `KittiDepthSelection`
+  (`jaxvision3d.data.kitti_depth`) read the official KITTI depth completion layout (the
+  ``data_depth_annotated`` drives with the KITTI raw images and calibrations, and
+  ``depth_selection/val_selection_cropped``) as the same samples;
 * `make_transforms`: bottom crop to the input height (``CropTop(output_height=)``), crop to the
   input width (random in training, the right part at test, as the reference) or a resize, and a
   random mirror in training; the camera follows every step;
@@ -48,6 +51,7 @@ import numpy as np
 from jaxvision3d import io
 from jaxvision3d.data import kitti
 from jaxvision3d.data import transforms as T
+from jaxvision3d.data.kitti_depth import KittiDepthCompletion, KittiDepthSelection
 from jaxvision3d.depth import silog
 from jaxvision3d.errors import CalibrationError, FileFormatError, ShapeError
 from jaxvision3d.models import gac_unet, resnet
@@ -56,6 +60,8 @@ __all__ = [
     "BACKBONES",
     "BATCH_KEYS",
     "DepthDataset",
+    "KittiDepthCompletion",
+    "KittiDepthSelection",
     "RandomCropToWidth",
     "compute_prior",
     "device_batch",
