@@ -51,7 +51,11 @@ import numpy as np
 from jaxvision3d import io
 from jaxvision3d.data import kitti
 from jaxvision3d.data import transforms as T
-from jaxvision3d.data.kitti_depth import KittiDepthCompletion, KittiDepthSelection
+from jaxvision3d.data.kitti_depth import (
+    KittiDepthCompletion,
+    KittiDepthSelection,
+    check_depth_scale,
+)
 from jaxvision3d.depth import silog
 from jaxvision3d.errors import CalibrationError, FileFormatError, ShapeError
 from jaxvision3d.models import gac_unet, resnet
@@ -124,7 +128,8 @@ class DepthDataset:
 
     Raises (when a sample is read; calibrations at construction):
       CalibrationError: a calibration without P2 (naming the file).
-      FileFormatError: a missing file, or a depth map of another size than its image.
+      FileFormatError: a missing file, a depth map of another size than its image, or one whose
+        depths are implausible at the PNG scale (`kitti_depth.check_depth_scale`).
     """
 
     def __init__(self, root, ids, *, sparse: str | None = None, depth_folder: str = "depth_2"):
@@ -152,6 +157,7 @@ class DepthDataset:
         else:
             path = self.root / self.depth_folder / f"{fid}.png"
             depth = io.read_depth_png(path)
+            check_depth_scale(depth, path)
             if depth.shape != image.shape[:2]:
                 raise FileFormatError(
                     f"depth map is {depth.shape} but image_2/{fid}.png is {image.shape[:2]}",

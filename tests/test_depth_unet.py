@@ -68,3 +68,22 @@ def test_crop_keeps_camera(tmp_path):
     np.testing.assert_allclose(
         out["P2"][:2, 2], [32 - 32, 8 - 8]
     )  # right 32 columns, bottom 8 rows
+
+
+def test_a_depth_png_of_another_scale_is_a_typed_error(tmp_path):
+    import cv2
+
+    from jaxvision3d.data.kitti_depth import check_depth_scale
+
+    ok = np.full((4, 6), 12.5, np.float32)
+    check_depth_scale(ok, tmp_path / "ok.png")
+    check_depth_scale(np.zeros((4, 6), np.float32), tmp_path / "empty.png")  # no depth: fine
+    # a map stored at another scale: 60000 counts read as x 256 is 234 m everywhere
+    mm = np.full((4, 6), 60000, np.uint16)
+    cv2.imwrite(str(tmp_path / "mm.png"), mm)
+    with pytest.raises(FileFormatError, match="another scale") as e:
+        check_depth_scale(io.read_depth_png(tmp_path / "mm.png"), tmp_path / "mm.png")
+    assert e.value.path == str(tmp_path / "mm.png")
+    # metres as integers read as x 256: 12 m -> 0.047 m
+    with pytest.raises(FileFormatError, match="median depth 0.04"):
+        check_depth_scale(np.full((4, 6), 12 / 256, np.float32), tmp_path / "m.png")

@@ -52,7 +52,30 @@ def drive_date(drive: str) -> str:
     return drive[:10]
 
 
+#: The depth range a map's median must fall in (metres): outside it, the PNG scale is wrong.
+PLAUSIBLE_MEDIAN_DEPTH = (0.1, 100.0)
+
+
+def check_depth_scale(depth: np.ndarray, path, *, scale: float = 256.0) -> None:
+    """Raises `FileFormatError` naming ``path`` when the median of the map's valid depths is
+    outside `PLAUSIBLE_MEDIAN_DEPTH` (0.1-100 m, the range the loss trains on): the PNG was
+    written with another scale than the ``scale`` it is read with (millimetres, say, or
+    metres as integers). A map without valid depth passes."""
+    valid = depth[depth > 0]
+    if valid.size == 0:
+        return
+    median = float(np.median(valid))
+    low, high = PLAUSIBLE_MEDIAN_DEPTH
+    if not low < median < high:
+        raise FileFormatError(
+            f"median depth {median:.4g} m is outside {low}-{high} m at the PNG scale {scale} "
+            "(value / scale = metres): was it written with another scale?",
+            path=str(path),
+        )
+
+
 def _check_same_size(depth: np.ndarray, image: np.ndarray, depth_path, image_path) -> None:
+    check_depth_scale(depth, depth_path)
     if depth.shape != image.shape[:2]:
         raise FileFormatError(
             f"ground truth is {depth.shape} but its image {image_path} is {image.shape[:2]}",
