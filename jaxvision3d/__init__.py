@@ -7,6 +7,8 @@ Systems (one task module each, everything a run, a benchmark or a notebook needs
 train and run it):
 
 * `jaxvision3d.gac`: the ground-aware monocular 3D detector (chapter 2);
+* `jaxvision3d.depth_unet`: the GAC U-Net, supervised depth with ground-aware convolution
+  (chapter 2);
 * `jaxvision3d.fsnet`: self-supervised full-scale depth with real poses (chapter 5).
 
 Shared building blocks:

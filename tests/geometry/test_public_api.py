@@ -33,7 +33,19 @@ def test_unknown_name_is_an_attribute_error():
 
 @pytest.mark.parametrize(
     "package",
-    ["detection", "depth", "io", "models", "data", "eval", "train", "viz", "gac", "fsnet"],
+    [
+        "detection",
+        "depth",
+        "io",
+        "models",
+        "data",
+        "eval",
+        "train",
+        "viz",
+        "gac",
+        "fsnet",
+        "depth_unet",
+    ],
 )
 def test_packages_import_and_are_documented(package):
     module = importlib.import_module(f"jaxvision3d.{package}")
