@@ -6,7 +6,7 @@ multi-scale SILog (`jaxvision3d.depth_unet`; the reference's visualDet3D ``MonoD
 
 Commands::
 
-    # the embedded synthetic world (generated and cached on first use), CPU, ~10 min (estimated)
+    # the embedded synthetic world (generated and cached on first use), CPU, about 6 min
     python -m experiments.gac_depth --config=experiments/gac_depth.py:demo --workdir=runs/gac_depth
     # dense training targets instead of the LiDAR-like (64-row) scan:
     python -m experiments.gac_depth --config=experiments/gac_depth.py:demo \\
@@ -124,9 +124,8 @@ def base_config() -> ml_collections.ConfigDict:
         warmup=20,
     )
     c.train = ml_collections.ConfigDict()
-    # Budget: a demo step (batch 8, 96x320, ResNet-34 width 16, GAC + DCNv2) measured 0.78 s on
-    # 2 shared CPU cores (load ~3), plus ~70 s of init + step compilation: 500 steps ~ 7.5 min;
-    # with data generation, the prior and the evaluation about 9-10 min (not yet run end to end).
+    # Budget: 500 steps; the whole demo (data generation, prior, training, evaluation) took 340 s
+    # on a fresh clone on 2 idle CPU cores (benchmarks/results/gac_depth_demo.json).
     c.train.num_steps = 500  # 0: epochs x steps per epoch
     c.train.epochs = 8
     c.train.ckpt_every = 250
