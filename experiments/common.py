@@ -16,12 +16,16 @@ from __future__ import annotations
 import json
 import pathlib
 import sys
+import time
 from collections.abc import Callable
 from typing import Any
 
 import ml_collections
 
 from jaxvision3d.train import loop
+
+#: Where the experiments cache generated data (synthetic data sets, flow masks): ``runs/data``.
+DATA_CACHE = pathlib.Path(__file__).resolve().parents[1] / "runs" / "data"
 
 
 def preset_config(
@@ -48,6 +52,51 @@ def preset_config(
         node[leaf] = value
     c.preset = name
     return c
+
+
+def synthetic_object_root(cfg) -> pathlib.Path:
+    """The cached synthetic KITTI object-layout data set of a config, generated on first use.
+
+    It depends on ``data.camera``, ``data.render_size``, ``data.num_frames``,
+    ``data.val_fraction`` and ``seed``, and lives in ``data.cache_dir``; experiments with the
+    same values share it. ``DONE`` (written after the data set was published complete) records
+    the generation time.
+    """
+    from jaxvision3d.data import synthetic
+
+    h, w = cfg.data.render_size
+    n, v = cfg.data.num_frames, cfg.data.val_fraction
+    key = f"object_{cfg.data.camera}_{h}x{w}_n{n}_v{v}_s{cfg.seed}"
+    root = pathlib.Path(cfg.data.cache_dir) / key
+    if not (root / "DONE").exists():
+        t0 = time.perf_counter()
+        synthetic.write_object_dataset(
+            root,
+            num_frames=n,
+            seed=cfg.seed,
+            rig=synthetic.camera_preset(cfg.data.camera, height=h, width=w),
+            val_fraction=v,
+            overwrite=True,  # our cache: DONE is missing, so whatever is there is stale
+        )
+        (root / "DONE").write_text(f"{time.perf_counter() - t0:.1f} s\n")
+    return root
+
+
+def object_layout_splits(cfg) -> tuple[pathlib.Path, list[str], list[str]]:
+    """``(training folder, train ids, val ids)`` of a KITTI object-layout data set: the cached
+    synthetic one (``data.kind == "synthetic"``) or ``data.root``; the splits are
+    ``data.train_split`` / ``data.val_split`` or the folder's ``ImageSets/{train,val}.txt``."""
+    from jaxvision3d.data import kitti
+
+    if cfg.data.kind == "synthetic":
+        root = synthetic_object_root(cfg)
+    else:
+        root = pathlib.Path(cfg.data.root)
+    if not (root / "training").is_dir():
+        raise FileNotFoundError(f"{root}: expected a KITTI object-layout folder with training/")
+    train_split = cfg.data.train_split or root / "ImageSets" / "train.txt"
+    val_split = cfg.data.val_split or root / "ImageSets" / "val.txt"
+    return root / "training", kitti.read_split_file(train_split), kitti.read_split_file(val_split)
 
 
 def workdir_layout(workdir: str | pathlib.Path) -> dict[str, pathlib.Path]:

@@ -72,7 +72,6 @@ from jaxvision3d.models import resnet
 from jaxvision3d.train import checkpoint, loop, optimizers
 from jaxvision3d.train import state as state_lib
 
-DATA_CACHE = pathlib.Path(__file__).resolve().parents[1] / "runs" / "data"
 STAGES = ("all", "teacher", "student", "eval")
 #: Post-optimisation variants evaluated every time (the thesis' ablation).
 POST_OPT_VARIANTS = {
@@ -101,7 +100,7 @@ def base_config() -> ml_collections.ConfigDict:
     # kitti_odometry: sequences/NN/..., poses/NN.txt; kitti_raw: the raw data root (date
     # folders); kitti360: the KITTI-360 root (calibration/, data_2d_raw/, data_poses/).
     c.data.root = ""
-    c.data.cache_dir = str(DATA_CACHE)
+    c.data.cache_dir = str(common.DATA_CACHE)
     c.data.camera = "kitti"  # synthetic rig preset
     c.data.camera_model = "pinhole"  # "pinhole" | "mei" | "kb" (fisheye: experiments.fsnet_fisheye)
     c.data.image = "image_2"

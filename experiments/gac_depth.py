@@ -51,14 +51,12 @@ import numpy as np
 
 from experiments import common
 from jaxvision3d import depth_unet, io, viz
-from jaxvision3d.data import kitti, synthetic
 from jaxvision3d.data import loader as loader_lib
 from jaxvision3d.data import transforms as T
 from jaxvision3d.eval import depth as depth_eval
 from jaxvision3d.train import loop, optimizers
 from jaxvision3d.train import state as state_lib
 
-DATA_CACHE = pathlib.Path(__file__).resolve().parents[1] / "runs" / "data"
 SHARED_KITTI_DEPTH = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_depth"
 
 
@@ -83,7 +81,7 @@ def base_config() -> ml_collections.ConfigDict:
     # kitti_depth_completion evaluation: "val" (the val drives) or "selection" (the benchmark's
     # 1000 frames of depth_selection/val_selection_cropped)
     c.data.val_set = "val"
-    c.data.cache_dir = str(DATA_CACHE)
+    c.data.cache_dir = str(common.DATA_CACHE)
     c.data.num_frames = 400
     c.data.val_fraction = 0.1
     c.data.render_size = (96, 320)
@@ -189,42 +187,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 # =================================================================================================
 # Data
 # =================================================================================================
-def synthetic_root(cfg) -> pathlib.Path:
-    """The cached synthetic object-layout dataset (with depth_2 and velodyne) for this config."""
-    h, w = cfg.data.render_size
-    n, v = cfg.data.num_frames, cfg.data.val_fraction
-    root = (
-        pathlib.Path(cfg.data.cache_dir) / f"object_{cfg.data.camera}_{h}x{w}_n{n}_v{v}_s{cfg.seed}"
-    )
-    if not (root / "DONE").exists():
-        t0 = time.perf_counter()
-        rig = synthetic.camera_preset(cfg.data.camera, height=h, width=w)
-        synthetic.write_object_dataset(
-            root,
-            num_frames=n,
-            seed=cfg.seed,
-            rig=rig,
-            val_fraction=v,
-            overwrite=True,
-        )
-        (root / "DONE").write_text(f"{time.perf_counter() - t0:.1f} s\n")
-    return root
-
-
 DATA_KINDS = ("synthetic", "kitti_object", "kitti", "kitti_depth_completion")
-
-
-def dataset_splits(cfg):
-    """Object layouts (``synthetic``, ``kitti_object``): ``(training folder, train ids, val
-    ids)``."""
-    if cfg.data.kind not in ("synthetic", "kitti_object", "kitti"):
-        raise ValueError(f"dataset_splits: an object-layout data.kind, got {cfg.data.kind!r}")
-    root = synthetic_root(cfg) if cfg.data.kind == "synthetic" else pathlib.Path(cfg.data.root)
-    if not (root / "training").is_dir():
-        raise FileNotFoundError(f"{root}: expected a KITTI object-layout folder with training/")
-    train_split = cfg.data.train_split or root / "ImageSets" / "train.txt"
-    val_split = cfg.data.val_split or root / "ImageSets" / "val.txt"
-    return root / "training", kitti.read_split_file(train_split), kitti.read_split_file(val_split)
 
 
 def make_datasets(cfg):
@@ -236,7 +199,7 @@ def make_datasets(cfg):
     if kind not in DATA_KINDS:
         raise ValueError(f"data.kind must be one of {DATA_KINDS}, got {kind!r}")
     if kind != "kitti_depth_completion":
-        folder, train_ids, val_ids = dataset_splits(cfg)
+        folder, train_ids, val_ids = common.object_layout_splits(cfg)
         return (
             depth_unet.make_dataset(cfg, folder, train_ids, train=True),
             depth_unet.make_dataset(cfg, folder, val_ids, train=False),

@@ -40,14 +40,13 @@ import numpy as np
 
 from experiments import common
 from jaxvision3d import gac, viz
-from jaxvision3d.data import kitti, synthetic
+from jaxvision3d.data import kitti
 from jaxvision3d.data import loader as loader_lib
 from jaxvision3d.eval import kitti_object
 from jaxvision3d.models import resnet
 from jaxvision3d.train import loop, optimizers
 from jaxvision3d.train import state as state_lib
 
-DATA_CACHE = pathlib.Path(__file__).resolve().parents[1] / "runs" / "data"
 SHARED_KITTI = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_object"
 
 
@@ -66,7 +65,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data = ml_collections.ConfigDict()
     c.data.kind = "synthetic"  # or "kitti"
     c.data.root = ""  # KITTI object folder holding training/; synthetic: generated under cache
-    c.data.cache_dir = str(DATA_CACHE)
+    c.data.cache_dir = str(common.DATA_CACHE)
     c.data.num_frames = 900  # synthetic frames rendered (train + val)
     c.data.val_fraction = 0.2
     c.data.render_size = (160, 512)
@@ -204,39 +203,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
 
 # =================================================================================================
-# Data
-# =================================================================================================
-def synthetic_root(cfg) -> pathlib.Path:
-    """The cached synthetic dataset for this config (generated on first use)."""
-    h, w = cfg.data.render_size
-    n, v = cfg.data.num_frames, cfg.data.val_fraction
-    key = f"object_{cfg.data.camera}_{h}x{w}_n{n}_v{v}_s{cfg.seed}"
-    root = pathlib.Path(cfg.data.cache_dir) / key
-    if not (root / "DONE").exists():
-        t0 = time.perf_counter()
-        rig = synthetic.camera_preset(cfg.data.camera, height=h, width=w)
-        synthetic.write_object_dataset(
-            root,
-            num_frames=cfg.data.num_frames,
-            seed=cfg.seed,
-            rig=rig,
-            val_fraction=cfg.data.val_fraction,
-            overwrite=True,  # our cache: DONE is missing, so whatever is there is stale
-        )
-        (root / "DONE").write_text(f"{time.perf_counter() - t0:.1f} s\n")
-    return root
-
-
-def dataset_splits(cfg) -> tuple[pathlib.Path, list[str], list[str]]:
-    root = synthetic_root(cfg) if cfg.data.kind == "synthetic" else pathlib.Path(cfg.data.root)
-    if not (root / "training").is_dir():
-        raise FileNotFoundError(f"{root}: expected a KITTI object folder with training/")
-    train_split = cfg.data.train_split or root / "ImageSets" / "train.txt"
-    val_split = cfg.data.val_split or root / "ImageSets" / "val.txt"
-    return root / "training", kitti.read_split_file(train_split), kitti.read_split_file(val_split)
-
-
-# =================================================================================================
 # Evaluation
 # =================================================================================================
 def evaluate(
@@ -346,7 +312,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     wd = pathlib.Path(workdir)
     dirs = common.workdir_layout(wd)
     t_start = time.perf_counter()
-    folder, train_ids, val_ids = dataset_splits(cfg)
+    folder, train_ids, val_ids = common.object_layout_splits(cfg)
     train_set = gac.make_dataset(cfg, folder, train_ids, train=True)
 
     table = gac.build_anchor_table(cfg, folder, train_ids, wd)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from experiments import gac_depth
+from experiments import common, gac_depth
 
 
 @pytest.mark.slow
@@ -23,6 +23,6 @@ def test_gac_depth_smoke_trains_resumes_and_evaluates(tmp_path):
     assert second["train/steps"] == 3
     steps = [json.loads(line)["step"] for line in (workdir / "metrics.jsonl").open()]
     assert steps == [1, 2, 3]
-    val_ids = gac_depth.dataset_splits(config)[2]
+    val_ids = common.object_layout_splits(config)[2]
     assert len(list((workdir / "predictions").glob("*.png"))) == len(val_ids)
     assert list((workdir / "figures").glob("*.png"))

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from experiments import gac_mono3d
+from experiments import common, gac_mono3d
 
 
 @pytest.mark.slow
@@ -29,7 +29,7 @@ def test_gac_smoke_trains_resumes_and_evaluates(tmp_path):
 
     assert (workdir / "kitti_eval.txt").read_text().startswith("Car AP@0.70, 0.70, 0.70:")
     predictions = sorted((workdir / "predictions" / "data").glob("*.txt"))
-    assert len(predictions) == len(gac_mono3d.dataset_splits(config)[2])
+    assert len(predictions) == len(common.object_layout_splits(config)[2])
     assert list((workdir / "figures").glob("*_det.png"))
     assert list((workdir / "figures").glob("*_gac_offsets.png"))
     assert json.loads((workdir / "metrics.json").read_text())["train/steps"] == 3
