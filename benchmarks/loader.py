@@ -91,18 +91,11 @@ def measure(dataset, transform, *, batch_size: int, num_workers: int, executor: 
         drop_last=True,
     )
     with loader:
-        it = iter(loader)
-        next(it)  # start-up (process spawn, first reads) excluded
-        t0 = time.perf_counter()
-        frames = 0
-        for batch in it:
-            frames += int(batch["batch_mask"].sum())
-        dt = time.perf_counter() - t0
-    return {"frames": frames, "seconds": dt, "frames_per_s": frames / dt}
+        return _frames_per_s(iter(loader))
 
 
 def _frames_per_s(it) -> dict:
-    next(it)  # start-up (process spawn, first reads) excluded, as in measure()
+    next(it)  # start-up (process spawn, first reads) excluded
     t0 = time.perf_counter()
     frames = 0
     for batch in it:

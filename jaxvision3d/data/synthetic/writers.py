@@ -129,10 +129,8 @@ _VELO_ELEVATIONS = np.deg2rad(np.linspace(2.0, -24.8, 64))
 # Encoders
 # =====================================================================================
 def _write_png(path: pathlib.Path, array: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", array, _PNG_RGB if array.ndim == 3 else _PNG_DEPTH)
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    path.write_bytes(buf.tobytes())
+    # Written in place: the whole data set is published atomically (`published`).
+    path.write_bytes(io.encode_png(array, _PNG_RGB if array.ndim == 3 else _PNG_DEPTH))
 
 
 def write_image(path: PathLike, rgb: np.ndarray) -> None:
