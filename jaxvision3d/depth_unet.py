@@ -54,7 +54,7 @@ from jaxvision3d.data import transforms as T
 from jaxvision3d.data.kitti_depth import (
     KittiDepthCompletion,
     KittiDepthSelection,
-    check_depth_scale,
+    check_depth_map,
 )
 from jaxvision3d.depth import silog
 from jaxvision3d.errors import CalibrationError, FileFormatError, ShapeError
@@ -79,13 +79,7 @@ __all__ = [
     "make_transforms",
 ]
 
-BACKBONES = {
-    "tiny": resnet.ResNetTiny,
-    "resnet18": resnet.ResNet18,
-    "resnet34": resnet.ResNet34,
-}
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+BACKBONES = {k: resnet.BY_NAME[k] for k in ("tiny", "resnet18", "resnet34")}
 BATCH_KEYS = ("image", "P2", "depth")
 CAMERA_HEIGHT = 1.65
 MAX_PRIOR_DEPTH = 75.0
@@ -129,7 +123,7 @@ class DepthDataset:
     Raises (when a sample is read; calibrations at construction):
       CalibrationError: a calibration without P2 (naming the file).
       FileFormatError: a missing file, a depth map of another size than its image, or one whose
-        depths are implausible at the PNG scale (`kitti_depth.check_depth_scale`).
+        depths are implausible at the PNG scale (`kitti_depth.check_depth_map`).
     """
 
     def __init__(self, root, ids, *, sparse: str | None = None, depth_folder: str = "depth_2"):
@@ -157,12 +151,7 @@ class DepthDataset:
         else:
             path = self.root / self.depth_folder / f"{fid}.png"
             depth = io.read_depth_png(path)
-            check_depth_scale(depth, path)
-            if depth.shape != image.shape[:2]:
-                raise FileFormatError(
-                    f"depth map is {depth.shape} but image_2/{fid}.png is {image.shape[:2]}",
-                    path=str(path),
-                )
+            check_depth_map(depth, image, path, self.root / "image_2" / f"{fid}.png")
         return {"image": image, "P2": calib.P2.copy(), "depth": depth.astype(np.float32), "id": fid}
 
 
@@ -186,11 +175,7 @@ def kitti_depth_sample(folder) -> dict:
         ) from None
     image = io.read_image(folder / "kitti_rgb.png")
     depth = io.read_depth_png(folder / "kitti_depth.png")
-    if depth.shape != image.shape[:2]:
-        raise FileFormatError(
-            f"depth map is {depth.shape} but kitti_rgb.png is {image.shape[:2]}",
-            path=str(folder / "kitti_depth.png"),
-        )
+    check_depth_map(depth, image, folder / "kitti_depth.png", folder / "kitti_rgb.png")
     calib = meta.get("calibration", meta.get("cam_params", meta))
     if all(k in calib for k in ("fx", "fy", "cx", "cy")):
         P2 = np.array(
@@ -257,7 +242,7 @@ def make_transforms(cfg, *, train: bool) -> T.Compose:
         ]
     if train and cfg.data.mirror:
         steps.append(T.RandomMirror(0.5))
-    steps.append(T.Normalize(mean=IMAGENET_MEAN, std=IMAGENET_STD))
+    steps.append(T.Normalize())  # ImageNet statistics
     return T.Compose(steps)
 
 

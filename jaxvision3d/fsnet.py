@@ -41,11 +41,7 @@ from jaxvision3d.errors import Jaxvision3dError
 from jaxvision3d.geometry import cameras
 from jaxvision3d.models import fsnet_depth, resnet
 
-ENCODERS = {
-    "tiny": resnet.ResNetTiny,
-    "resnet18": resnet.ResNet18,
-    "resnet34": resnet.ResNet34,
-}
+ENCODERS = {k: resnet.BY_NAME[k] for k in ("tiny", "resnet18", "resnet34")}
 
 
 def camera_arrays(camera: cameras.Camera) -> tuple[np.ndarray, np.ndarray]:

@@ -63,15 +63,7 @@ __all__ = [
     "to_original_frame",
 ]
 
-BACKBONES = {
-    "tiny": resnet.ResNetTiny,
-    "resnet18": resnet.ResNet18,
-    "resnet34": resnet.ResNet34,
-    "resnet50": resnet.ResNet50,
-    "resnet101": resnet.ResNet101,
-}
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+BACKBONES = resnet.BY_NAME
 
 #: What the train step takes from a host batch.
 BATCH_KEYS = (
@@ -99,7 +91,7 @@ def make_transforms(cfg, *, train: bool) -> T.Compose:
     steps.append(T.Resize(h, w))
     if train and cfg.data.mirror:
         steps.append(T.RandomMirror(0.5))
-    steps.append(T.Normalize(mean=IMAGENET_MEAN, std=IMAGENET_STD))
+    steps.append(T.Normalize())  # ImageNet statistics
     return T.Compose(steps)
 
 

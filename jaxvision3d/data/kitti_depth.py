@@ -74,7 +74,9 @@ def check_depth_scale(depth: np.ndarray, path, *, scale: float = 256.0) -> None:
         )
 
 
-def _check_same_size(depth: np.ndarray, image: np.ndarray, depth_path, image_path) -> None:
+def check_depth_map(depth: np.ndarray, image: np.ndarray, depth_path, image_path) -> None:
+    """`check_depth_scale`, then `FileFormatError` (naming ``depth_path``) when the map's size
+    differs from its image's."""
     check_depth_scale(depth, depth_path)
     if depth.shape != image.shape[:2]:
         raise FileFormatError(
@@ -181,7 +183,7 @@ class KittiDepthCompletion:
         image_path, depth_path = self.image_path(index), self.depth_path(index)
         image = io.read_image(image_path)
         depth = io.read_depth_png(depth_path)
-        _check_same_size(depth, image, depth_path, image_path)
+        check_depth_map(depth, image, depth_path, image_path)
         return {
             "image": image,
             "P2": self._P[drive_date(drive), cam].copy(),
@@ -244,7 +246,7 @@ class KittiDepthSelection:
         K = np.asarray(values, np.float64).reshape(3, 3)
         image = io.read_image(image_path)
         depth = io.read_depth_png(depth_path)
-        _check_same_size(depth, image, depth_path, image_path)
+        check_depth_map(depth, image, depth_path, image_path)
         return {
             "image": image,
             "P2": np.concatenate([K, np.zeros((3, 1))], 1),

@@ -37,6 +37,7 @@ import numpy as np
 from jaxvision3d.errors import Jaxvision3dError
 
 __all__ = [
+    "BY_NAME",
     "BasicBlock",
     "Bottleneck",
     "ResNet",
@@ -293,6 +294,15 @@ ResNetTiny = functools.partial(ResNet, stage_sizes=(1, 1, 1, 1), block_cls=Basic
 ResNetTinyBottleneck = functools.partial(
     ResNet, stage_sizes=(1, 1, 1, 1), block_cls=Bottleneck, width=4
 )
+
+#: The backbones by the names the experiment configs use (``model.backbone`` / ``encoder``).
+BY_NAME = {
+    "tiny": ResNetTiny,
+    "resnet18": ResNet18,
+    "resnet34": ResNet34,
+    "resnet50": ResNet50,
+    "resnet101": ResNet101,
+}
 
 
 def _model_field(model, name, default=None):
