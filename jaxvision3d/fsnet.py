@@ -94,7 +94,7 @@ class FrameDataset:
             path = seq.sequence_dir / folder / f"{frame:06d}.png"
         else:  # KITTI raw drives: 10-digit names
             path = seq.drive_dir / folder / f"{frame:010d}.png"
-        return read_depth_map(path, scale)
+        return io.read_depth_png(path, scale=scale)
 
     def __getitem__(self, i: int) -> dict:
         s, j = self.index[i]
@@ -141,11 +141,6 @@ def sequence_name(seq) -> str:
         if getattr(seq, attr, None):
             return str(getattr(seq, attr)).replace("/", "_")
     return pathlib.Path(seq.drive_dir).name
-
-
-def read_depth_map(path: pathlib.Path, scale: float) -> np.ndarray:
-    """A uint16 depth PNG as float32 metres (``value / scale``; 0 = none): `io.read_depth_png`."""
-    return io.read_depth_png(path, scale=scale)
 
 
 @dataclasses.dataclass(frozen=True, repr=False)

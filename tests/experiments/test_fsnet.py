@@ -10,6 +10,7 @@ import pytest
 
 from experiments import fsnet
 from jaxvision3d import fsnet as fsnet_lib
+from jaxvision3d import io
 from jaxvision3d.data import loader as loader_lib
 from jaxvision3d.data import transforms as T
 from jaxvision3d.depth import photometric
@@ -28,7 +29,7 @@ def _with_gt(config, dataset, i):
     s, j = dataset.index[i]
     seq = dataset.sequences[s]
     frame = int(seq.frames[j])
-    gt = fsnet_lib.read_depth_map(seq.sequence_dir / "depth_2" / f"{frame:06d}.png", 256.0)
+    gt = io.read_depth_png(seq.sequence_dir / "depth_2" / f"{frame:06d}.png")
     sample["depth"] = np.where(gt > 0, gt, 300.0)  # the sky is far away
     return sample
 
@@ -181,9 +182,9 @@ def test_depth_maps_are_checked(tmp_path):
     from jaxvision3d.errors import FileFormatError
 
     with pytest.raises(FileFormatError, match="not found"):
-        fsnet_lib.read_depth_map(tmp_path / "missing.png", 256.0)
+        io.read_depth_png(tmp_path / "missing.png")
     cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((4, 5, 3), np.uint8))
     with pytest.raises(FileFormatError, match="uint16"):
-        fsnet_lib.read_depth_map(tmp_path / "rgb.png", 256.0)
+        io.read_depth_png(tmp_path / "rgb.png")
     cv2.imwrite(str(tmp_path / "d.png"), np.full((4, 5), 512, np.uint16))
-    np.testing.assert_array_equal(fsnet_lib.read_depth_map(tmp_path / "d.png", 256.0), 2.0)
+    np.testing.assert_array_equal(io.read_depth_png(tmp_path / "d.png"), 2.0)

@@ -10,6 +10,7 @@ import pytest
 
 from experiments import fsnet, fsnet_fisheye
 from jaxvision3d import fsnet as fsnet_lib
+from jaxvision3d import io
 from jaxvision3d.data import loader as loader_lib
 from jaxvision3d.data import transforms as T
 from jaxvision3d.depth import photometric
@@ -46,7 +47,7 @@ def test_true_radial_distance_minimises_the_fisheye_photometric_loss(smoke_confi
         seq_i, j = dataset.index[i]
         seq = dataset.sequences[seq_i]
         frame = int(seq.frames[j])
-        dist = fsnet_lib.read_depth_map(seq.sequence_dir / "distance_2" / f"{frame:06d}.png", 256.0)
+        dist = io.read_depth_png(seq.sequence_dir / "distance_2" / f"{frame:06d}.png")
         s["depth"] = np.where(dist > 0, dist, 300.0)
         s["valid_mask"] = (s["valid_mask"] > 0) & (dist > 0)
         samples.append(T.Compose([T.ConvertToFloat(), T.KeepOriginal(), T.Normalize()])(s))
